@@ -1,0 +1,1 @@
+"""Recording readers and writers: the TEDAS-like export (``.tdx``) and MCAP archives."""

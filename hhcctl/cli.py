@@ -1,0 +1,130 @@
+"""The ``hhcctl`` command line: a thin front over the library.
+
+Commands are registered here by name with their one-line purpose and the module that
+holds them; a command's module is imported only when that command runs, so ``hhcctl
+--help`` and every single command start fast (the controller's solvers, matplotlib and
+scipy are never imported by a command that does not need them).
+
+Exit codes mean one thing everywhere: 0 done, 1 refused or soft failure, 2 bad input or
+usage. Library errors (:class:`hhcctl.errors.HhcctlError`) become one line on stderr;
+no command ever shows a traceback unless ``HHCCTL_DEBUG=1`` is set.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+
+import click
+
+from hhcctl import __version__
+from hhcctl.errors import HhcctlError
+
+__all__ = ["cli", "main", "COMMANDS"]
+
+#: name -> (module, attribute, one-line purpose). The purpose is shown by ``--help``
+#: without importing the module.
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "inspect": ("hhcctl.cmd_recordings", "inspect_cmd", "Show a recording's header summary and damage report."),
+    "analyze": ("hhcctl.cmd_recordings", "analyze_cmd", "Harmonic analysis (n/rev loads) of one or more recordings."),
+    "convert": ("hhcctl.cmd_recordings", "convert_cmd", "Convert a recording to an MCAP archive."),
+    "simulate": ("hhcctl.cmd_simulate", "simulate_cmd", "Simulate the rotor and balance and write a TEDAS-like recording."),
+    "excite": ("hhcctl.cmd_identify", "excite_cmd", "Write a random identification schedule within the limits."),
+    "identify": ("hhcctl.cmd_identify", "identify_cmd", "Identify the transfer matrix T from recordings."),
+    "tmatrix": ("hhcctl.cmd_identify", "tmatrix_cmd", "Inspect a T-matrix file and its quality figures."),
+    "solve": ("hhcctl.cmd_solve", "solve_cmd", "Compute the next constrained HHC / tracking proposal."),
+    "keygen": ("hhcctl.cmd_rig", "keygen_cmd", "Write a new pre-shared rig key (32 random bytes, mode 0600)."),
+    "rig": ("hhcctl.cmd_rig", "rig_cmd", "Run the META rig emulator, or query a rig's state."),
+    "push": ("hhcctl.cmd_rig", "push_cmd", "Show a proposal, ask the operator and send it to the rig."),
+    "record": ("hhcctl.cmd_rig", "record_cmd", "Ask the rig to record N revolutions and fetch the file."),
+    "loop": ("hhcctl.cmd_loop", "loop_cmd", "Run the semi-closed loop against a rig: baseline, identification, control steps."),
+    "demo": ("hhcctl.cmd_loop", "demo_cmd", "Run the source paper's test end to end on an in-process emulated rig."),
+    "plot": ("hhcctl.cmd_plot", "plot_cmd", "Draw imbalance, progression, harmonic, T-matrix or clock plots."),
+    "report": ("hhcctl.cmd_plot", "report_cmd", "Write a self-contained HTML report of a loop's work folder."),
+}
+
+
+class CliError(click.ClickException):
+    """A library error shown as one line, with the library's exit code."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+    def show(self, file=None) -> None:  # noqa: D102 - click API
+        click.echo(f"hhcctl: error: {self.format_message()}", err=True)
+
+
+def _available(name: str) -> bool:
+    module = COMMANDS[name][0]
+    return importlib.util.find_spec(module) is not None
+
+
+class LazyGroup(click.Group):
+    """A click group whose commands are imported on first use."""
+
+    def list_commands(self, ctx):
+        return [name for name in COMMANDS if _available(name)]
+
+    def get_command(self, ctx, name):
+        if name not in COMMANDS or not _available(name):
+            return None
+        module, attr, _ = COMMANDS[name]
+        return getattr(importlib.import_module(module), attr)
+
+    def format_commands(self, ctx, formatter):
+        rows = [(name, COMMANDS[name][2]) for name in self.list_commands(ctx)]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except HhcctlError as exc:
+            if os.environ.get("HHCCTL_DEBUG"):
+                raise
+            raise CliError(str(exc), exc.exit_code) from exc
+        except OSError as exc:
+            if os.environ.get("HHCCTL_DEBUG"):
+                raise
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            raise CliError(f"{where}{exc.strerror or exc}", 2) from exc
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="hhcctl")
+def cli():
+    """hhcctl: rotor-balance harmonics, T-matrix identification and constrained HHC.
+
+    Every command that reads a recording takes TEDAS-like ``.tdx`` files and MCAP
+    archives alike. Exit codes: 0 done, 1 refused, 2 bad input or usage.
+    """
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: run the CLI and never show a traceback.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments without the program name; ``sys.argv[1:]`` by default.
+    """
+    try:
+        cli.main(args=argv, prog_name="hhcctl", standalone_mode=True)
+    except KeyboardInterrupt:  # pragma: no cover - interactive
+        click.echo("hhcctl: interrupted", err=True)
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as exc:  # a bug, not bad input: still one line
+        if os.environ.get("HHCCTL_DEBUG"):
+            raise
+        click.echo(f"hhcctl: internal error: {type(exc).__name__}: {exc} "
+                   "(set HHCCTL_DEBUG=1 for the traceback)", err=True)
+        sys.exit(3)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,1 @@
+"""Analysis pipelines: harmonic analysis, identification of T, the HHC/tracking controller."""
