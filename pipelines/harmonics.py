@@ -1,0 +1,181 @@
+"""Per-revolution harmonic coefficients (n/rev), block and sample-recursive.
+
+Both methods follow ``conventions.md``: from the S samples of one revolution,
+``x_0 = (1/S) sum x_j``, ``x_nc = (2/S) sum x_j cos(n psi_j)``,
+``x_ns = (2/S) sum x_j sin(n psi_j)`` with ``psi_j = 2 pi j / S``.
+
+:func:`block_coefficients` does it with one real FFT over (revolutions x samples x
+channels). :func:`recursive_coefficients` is the recursive harmonic analysis (RHA) that a
+real-time system runs: a sliding DFT updated sample by sample, ``X_n(j) = X_n(j-1) +
+(x_j - x_{j-S}) e^{-i n psi_j}``, written in vectorised form as a difference of cumulative
+sums. At the last sample of each revolution it equals the block result.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hhcctl.errors import InputError
+
+__all__ = ["block_coefficients", "recursive_coefficients", "parse_harmonics", "tone_leakage"]
+
+
+def parse_harmonics(spec, samples_per_rev: int | None = None) -> list[int]:
+    """Parse a harmonic selection: ``"0-5"``, ``"1,4"``, ``"1,3-5"`` or an iterable of int.
+
+    Parameters
+    ----------
+    spec : str or iterable of int
+        The selection.
+    samples_per_rev : int, optional
+        If given, harmonics must be below the Nyquist order S/2.
+
+    Returns
+    -------
+    list of int
+        Sorted, unique harmonic orders.
+    """
+    if isinstance(spec, str):
+        out: set[int] = set()
+        for part in spec.replace(" ", "").split(","):
+            if not part:
+                continue
+            try:
+                if "-" in part:
+                    a, b = part.split("-", 1)
+                    lo, hi = int(a), int(b)
+                    if hi < lo:
+                        raise ValueError
+                    out.update(range(lo, hi + 1))
+                else:
+                    out.add(int(part))
+            except ValueError:
+                raise InputError(f"bad harmonic selection {spec!r} (use e.g. 0-5 or 1,4)") from None
+        orders = sorted(out)
+    else:
+        orders = sorted({int(n) for n in spec})
+    if not orders:
+        raise InputError("no harmonics selected")
+    if orders[0] < 0:
+        raise InputError(f"harmonic orders must be >= 0, got {orders[0]}")
+    if samples_per_rev is not None and orders[-1] >= samples_per_rev // 2:
+        raise InputError(f"harmonic {orders[-1]} is at or above the Nyquist order "
+                         f"{samples_per_rev // 2} for {samples_per_rev} samples/rev")
+    return orders
+
+
+def block_coefficients(x: np.ndarray, harmonics) -> tuple[np.ndarray, np.ndarray]:
+    """Cosine and sine coefficients of every revolution by one FFT.
+
+    Parameters
+    ----------
+    x : ndarray, shape (R, S, C)
+        Samples of R revolutions, S per revolution, C channels (any unit).
+    harmonics : sequence of int
+        Orders n; n = 0 gives the mean (in ``c``; ``s`` is 0).
+
+    Returns
+    -------
+    c, s : ndarray, shape (R, len(harmonics), C)
+        ``x_nc`` and ``x_ns`` in the unit of x.
+    """
+    x = np.asarray(x)
+    if x.ndim != 3:
+        raise InputError(f"samples must have shape (R, S, C), got {x.shape}")
+    S = x.shape[1]
+    orders = np.asarray(list(harmonics), dtype=np.int64)
+    X = np.fft.rfft(x, axis=1)[:, orders, :]
+    gain = np.where(orders == 0, 1.0 / S, 2.0 / S)[None, :, None]
+    c = X.real * gain
+    s = -X.imag * gain
+    return c, s
+
+
+def recursive_coefficients(x: np.ndarray, harmonics) -> tuple[np.ndarray, np.ndarray]:
+    """Sliding (sample-recursive) harmonic analysis over a continuous sample stream.
+
+    Parameters
+    ----------
+    x : ndarray, shape (N, C) or (R, S, C)
+        Samples in time order; a (R, S, C) array is taken as R consecutive revolutions.
+        Sample 0 is at psi = 0.
+    harmonics : sequence of int
+        Orders n.
+
+    Returns
+    -------
+    c, s : ndarray, shape (N - S + 1, len(harmonics), C)
+        Coefficients over the revolution ending at each sample, from sample S-1 on; row
+        ``k*S`` (the last sample of revolution k, counted from row 0 = sample S-1) equals
+        :func:`block_coefficients` of revolution k.
+
+    Notes
+    -----
+    Needs S: for an (N, C) input pass it as ``x.reshape(-1, S, C)``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 3:
+        raise InputError("recursive_coefficients needs (R, S, C) so that S is known")
+    R, S, C = x.shape
+    flat = x.reshape(R * S, C)
+    orders = np.asarray(list(harmonics), dtype=np.int64)
+    j = np.arange(R * S)
+    # psi_j repeats every S samples; the phase table is taken modulo S to stay exact.
+    phase = np.exp(-2j * np.pi * np.outer(j % S, orders) / S)  # (N, K)
+    z = flat[:, None, :] * phase[:, :, None]  # (N, K, C)
+    csum = np.cumsum(z, axis=0)
+    window = csum[S - 1:].copy()
+    window[1:] -= csum[:-S]
+    gain = np.where(orders == 0, 1.0 / S, 2.0 / S)[None, :, None]
+    # The window ending at sample m holds samples m-S+1..m: re-reference its phase to
+    # that window's own psi = 0 so every row reads like a block revolution.
+    m0 = (np.arange(S - 1, R * S) - (S - 1)) % S
+    rot = np.exp(2j * np.pi * np.outer(m0, orders) / S)[:, :, None]
+    W = window * rot * gain
+    return W.real, -W.imag
+
+
+def tone_leakage(freq_per_rev: float, harmonics, n_revs: int, samples_per_rev: int,
+                 amplitude: float = 1.0, phase: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients that a non-synchronous tone puts into each revolution's harmonics.
+
+    A tone ``A cos(2 pi f r + phi)`` (r in revolutions, f in /rev, not an integer) analysed
+    revolution by revolution leaks into every order n; its phase advances by ``2 pi f``
+    per revolution, so the error changes from revolution to revolution.
+
+    Parameters
+    ----------
+    freq_per_rev : float
+        Tone frequency f in cycles per revolution.
+    harmonics : sequence of int
+        Orders n.
+    n_revs : int
+        Revolutions R.
+    samples_per_rev : int
+        S.
+    amplitude : float
+        A.
+    phase : float
+        phi at the start of revolution 0, rad.
+
+    Returns
+    -------
+    c, s : ndarray, shape (R, len(harmonics))
+        The error in ``x_nc`` and ``x_ns`` of each revolution, in the unit of A.
+    """
+    S = samples_per_rev
+    orders = np.asarray(list(harmonics), dtype=float)
+    j = np.arange(S)
+
+    def dsum(nu):
+        # (1/S) sum_j exp(i 2 pi nu j / S), evaluated directly: S is small.
+        return np.exp(2j * np.pi * np.outer(nu, j) / S).mean(axis=1)
+
+    d_pos = dsum(freq_per_rev - orders)  # from the e^{+i...} half of the cosine
+    d_neg = dsum(-freq_per_rev - orders)
+    phik = phase + 2 * np.pi * freq_per_rev * np.arange(n_revs)
+    ep = np.exp(1j * phik)[:, None]
+    # sum_j A cos(.) e^{-i n psi_j} / S = A/2 (e^{i phi_k} D(f-n) + e^{-i phi_k} D(-f-n))
+    X = 0.5 * amplitude * (ep * d_pos[None, :] + np.conj(ep) * d_neg[None, :])
+    gain = np.where(orders == 0, 1.0, 2.0)[None, :]
+    return (X.real * gain), (-X.imag * gain)
