@@ -1,0 +1,79 @@
+"""The pre-shared rig key: 32 random bytes in a file only its owner can read.
+
+Both the rig emulator and the client load the key with :func:`load_key`, which refuses
+a key file that any group or other user can read or write: a key others can read
+authenticates nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import stat
+
+from hhcctl.errors import InputError
+
+__all__ = ["KEY_SIZE", "generate_key", "load_key"]
+
+KEY_SIZE = 32
+
+
+def generate_key(path, *, overwrite: bool = False) -> str:
+    """Write a new key of :data:`KEY_SIZE` random bytes with mode 0600.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Where to write it.
+    overwrite : bool, optional
+        Replace an existing file (default: refuse, so a working key is never lost).
+
+    Returns
+    -------
+    str
+        The path written.
+    """
+    path = os.fspath(path)
+    if os.path.exists(path) and not overwrite:
+        raise InputError("key file exists; refusing to overwrite it (use --force)", path)
+    key = secrets.token_bytes(KEY_SIZE)
+    tmp = f"{path}.tmp{os.getpid()}"
+    # Created 0600 from the start: there is no moment where others could read it.
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.write(fd, key)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.chmod(tmp, 0o600)  # the umask may only have removed bits; be explicit
+    os.replace(tmp, path)
+    return path
+
+
+def load_key(path) -> bytes:
+    """Read a key file, refusing one that group or others may read or write.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    bytes
+        The key, :data:`KEY_SIZE` bytes.
+    """
+    path = os.fspath(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise InputError("key file not found", path) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError("key file is not a regular file", path)
+    if os.name == "posix" and st.st_mode & 0o077:
+        raise InputError(f"key file has mode {stat.S_IMODE(st.st_mode):04o}, readable or "
+                         "writable by others; run chmod 600 on it", path)
+    with open(path, "rb") as fh:
+        key = fh.read(KEY_SIZE + 1)
+    if len(key) != KEY_SIZE:
+        raise InputError(f"key file holds {len(key)} bytes, expected {KEY_SIZE}", path)
+    return key

@@ -1,0 +1,738 @@
+"""The META control system as a state machine: commands in, plant revolutions out.
+
+:class:`Rig` owns a plant (:class:`hhcctl.hil.plant.RotorPlant` or anything with its
+interface) and everything the real rig enforces on its own side, whatever a client
+says: its limits (a command outside them is refused with a reason and nothing of it is
+applied), a slew limit towards new controls, a heartbeat watchdog that ramps the
+dynamic inputs to zero, per-link replay protection and rate limits, idempotent
+set-controls by command id, and counters of every accepted and refused datagram.
+
+There are no sockets here: :meth:`Rig.handle` takes one datagram and returns the reply
+(or ``None``), :meth:`Rig.step` advances the plant by revolutions and returns the stream
+datagrams to send. The UDP server (:mod:`hhcctl.hil.server`) only moves bytes and paces
+:meth:`Rig.step` in (scaled) real time, so this module is tested without a network and
+with an injected clock.
+"""
+
+from __future__ import annotations
+
+import base64
+import copy
+import hashlib
+import math
+import os
+import re
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from hhcctl.errors import InputError
+from hhcctl.hil import protocol as P
+
+__all__ = ["RigLimits", "Handled", "Rig", "HHC_HARMONICS", "dynamic_vector"]
+
+HHC_HARMONICS = ("2", "3", "4", "5")
+_ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
+_TOL = 1e-9
+#: Largest raw chunk of a recording in one FETCH reply (base64 grows it by 4/3).
+FETCH_CHUNK = 8192
+_MAX_COMMAND_IDS = 4096
+_MAX_RECORDS = 64
+
+
+@dataclass(frozen=True)
+class RigLimits:
+    """The rig's own limits and protocol settings (see ``hil/rig_limits.toml``).
+
+    Attributes
+    ----------
+    tracking_max_offset_deg : float
+        Largest ``|dtheta_0b|``, deg.
+    hhc_max_deg : float
+        Largest value of the ``hhc_constraint`` form of ``(theta_nc, theta_ns)``, deg.
+    hhc_constraint : str
+        ``"l1"`` (``|c| + |s|``), ``"circle"`` or ``"box"``.
+    max_step_deg : float
+        Largest change of one component per command, deg; 0 for none.
+    slew_deg_per_s : float
+        Actuator slew limit per component, deg/s of plant time.
+    watchdog_s : float
+        Heartbeat timeout once armed, s of wall clock.
+    timestamp_window_s : float
+        Accepted clock difference, s.
+    max_links, rate_per_s, rate_burst : int, float, int
+        Replay-table size and per-link token bucket.
+    settle_timeout_revs, max_record_revs : int
+        Revolutions to wait for settling before recording flagged; largest recording.
+    max_subscribers : int
+    max_lease_s : float
+    """
+
+    tracking_max_offset_deg: float = 0.5
+    hhc_max_deg: float = 0.5
+    hhc_constraint: str = "l1"
+    max_step_deg: float = 0.0
+    slew_deg_per_s: float = 2.0
+    watchdog_s: float = 2.0
+    timestamp_window_s: float = 5.0
+    max_links: int = 256
+    rate_per_s: float = 2000.0
+    rate_burst: int = 400
+    settle_timeout_revs: int = 175
+    max_record_revs: int = 5000
+    max_subscribers: int = 8
+    max_lease_s: float = 60.0
+
+    _TOML = {
+        "limits": {"tracking_max_offset_deg": "tracking_max_offset_deg",
+                   "hhc_max_deg": "hhc_max_deg", "hhc_constraint": "hhc_constraint",
+                   "max_step_deg": "max_step_deg"},
+        "actuators": {"slew_deg_per_s": "slew_deg_per_s"},
+        "watchdog": {"timeout_s": "watchdog_s"},
+        "protocol": {"timestamp_window_s": "timestamp_window_s", "max_links": "max_links",
+                     "rate_per_s": "rate_per_s", "rate_burst": "rate_burst"},
+        "recording": {"settle_timeout_revs": "settle_timeout_revs",
+                      "max_revs": "max_record_revs"},
+        "stream": {"max_subscribers": "max_subscribers", "max_lease_s": "max_lease_s"},
+    }
+
+    @classmethod
+    def default(cls) -> "RigLimits":
+        """The limits shipped with the package (``hil/rig_limits.toml``)."""
+        return cls.from_toml(os.path.join(os.path.dirname(__file__), "rig_limits.toml"))
+
+    @classmethod
+    def from_toml(cls, path) -> "RigLimits":
+        """Read limits from a TOML file; unknown tables or keys are refused (typos).
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+        """
+        if sys.version_info >= (3, 11):
+            import tomllib
+        else:  # pragma: no cover
+            import tomli as tomllib
+        path = os.fspath(path)
+        try:
+            with open(path, "rb") as fh:
+                doc = tomllib.load(fh)
+        except FileNotFoundError:
+            raise InputError("limits file not found", path) from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"not valid TOML: {exc}", path) from None
+        values = {}
+        for table, entries in doc.items():
+            if table not in cls._TOML or not isinstance(entries, dict):
+                raise InputError(f"unknown table [{table}]", path)
+            for key, value in entries.items():
+                if key not in cls._TOML[table]:
+                    raise InputError(f"unknown key {key!r} in [{table}]", path)
+                values[cls._TOML[table][key]] = value
+        try:
+            limits = cls(**values)
+            limits.validate()
+        except (TypeError, ValueError) as exc:
+            raise InputError(str(exc), path) from None
+        return limits
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` for a setting that makes no sense."""
+        for name in ("tracking_max_offset_deg", "hhc_max_deg", "slew_deg_per_s",
+                     "watchdog_s", "timestamp_window_s", "rate_per_s", "max_lease_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not isinstance(self.max_step_deg, (int, float)) or self.max_step_deg < 0:
+            raise ValueError(f"max_step_deg must be >= 0, got {self.max_step_deg!r}")
+        if self.hhc_constraint not in ("l1", "circle", "box"):
+            raise ValueError(f"hhc_constraint must be l1, circle or box, got {self.hhc_constraint!r}")
+        for name in ("max_links", "rate_burst", "settle_timeout_revs", "max_record_revs",
+                     "max_subscribers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+    def to_dict(self) -> dict:
+        """The settings as a plain dict (what status reports)."""
+        return asdict(self)
+
+
+@dataclass
+class Handled:
+    """What :meth:`Rig.handle` did with one datagram (for the server's log).
+
+    Attributes
+    ----------
+    reply : bytes or None
+        Datagram to send back to the sender, or None (never for unauthenticated input).
+    accepted : bool
+    type : str
+        Message type name, or ``"?"`` when the datagram did not authenticate.
+    reason, detail : str
+        Refusal reason code and detail ("" when accepted).
+    link_id, seq : int
+        Header fields (as claimed, for refused datagrams; -1 if unreadable).
+    """
+
+    reply: bytes | None
+    accepted: bool
+    type: str
+    reason: str = ""
+    detail: str = ""
+    link_id: int = -1
+    seq: int = -1
+
+
+class _Refuse(Exception):
+    def __init__(self, reason: str, detail: str):
+        self.reason, self.detail = reason, detail
+        super().__init__(f"{reason}: {detail}")
+
+
+@dataclass
+class _Link:
+    last_seq: int
+    max_ts: int
+    tokens: float
+    tok_ns: int
+
+
+@dataclass
+class _Sub:
+    addr: object
+    expires_ns: int
+    k: int = 0
+
+
+@dataclass
+class _Recording:
+    record_id: str
+    test_point: str
+    revs: int
+    state: str = "settling"  # settling | recording | done | failed
+    waited: int = 0
+    settled: bool = True
+    parts: list = field(default_factory=list)
+    got: int = 0
+    result: dict | None = None
+    error: str = ""
+
+    def report(self) -> dict:
+        out = {"record_id": self.record_id, "state": self.state, "test_point": self.test_point,
+               "revs": self.revs, "recorded": self.got, "waited_revs": self.waited}
+        if self.result:
+            out.update(self.result)
+        if self.error:
+            out["error"] = self.error
+        return out
+
+
+def dynamic_vector(controls: dict) -> np.ndarray:
+    """The dynamic inputs of a header ``controls`` dict as one vector, deg.
+
+    Order: ``offsets_deg`` of blades 1..N_b, then ``2c, 2s, 3c, 3s, 4c, 4s, 5c, 5s``.
+    """
+    hhc = controls.get("hhc_deg", {})
+    return np.array(list(controls["offsets_deg"])
+                    + [float(v) for n in HHC_HARMONICS for v in hhc.get(n, (0.0, 0.0))],
+                    dtype=float)
+
+
+def _with_dynamic(controls: dict, vec: np.ndarray) -> dict:
+    out = copy.deepcopy(controls)
+    nb = len(controls["offsets_deg"])
+    out["offsets_deg"] = [float(v) for v in vec[:nb]]
+    out["hhc_deg"] = {n: [float(vec[nb + 2 * i]), float(vec[nb + 2 * i + 1])]
+                      for i, n in enumerate(HHC_HARMONICS)}
+    return out
+
+
+def _finite_list(value, n: int, what: str) -> list[float]:
+    if not isinstance(value, list) or len(value) != n:
+        raise _Refuse("malformed", f"{what} must be a list of {n} numbers")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise _Refuse("malformed", f"{what} holds a non-finite or non-numeric value")
+        out.append(float(v))
+    return out
+
+
+def _ident(payload: dict, key: str) -> str:
+    v = payload.get(key)
+    if not isinstance(v, str) or not _ID_RE.match(v):
+        raise _Refuse("malformed", f"{key} must be 1..64 of [A-Za-z0-9_.:-]")
+    return v
+
+
+class Rig:
+    """The emulated META control system (socket-free).
+
+    Parameters
+    ----------
+    plant : object
+        A plant with the :class:`hhcctl.hil.plant.RotorPlant` interface (``controls``,
+        ``set_controls``, ``run``, ``header``, ``settled``, ``stop``).
+    key : bytes
+        The pre-shared key.
+    limits : RigLimits, optional
+        The rig's own limits; the packaged defaults if omitted.
+    export_dir : str, optional
+        Folder for recordings (created on first use). Without it, RECORD is refused.
+    clock_ns : callable, optional
+        Wall clock in ns since the epoch (``time.time_ns``); injected by tests.
+    scenario : str, optional
+        Name reported in status.
+    """
+
+    def __init__(self, plant, key: bytes, limits: RigLimits | None = None, *,
+                 export_dir=None, clock_ns=time.time_ns, scenario: str = ""):
+        self.plant = plant
+        self._key = bytes(key)
+        self.limits = limits or RigLimits.default()
+        self.export_dir = None if export_dir is None else os.fspath(export_dir)
+        self._clock = clock_ns
+        self.scenario = scenario
+        self.applied = copy.deepcopy(plant.controls)
+        self.applied.setdefault("hhc_deg", {n: [0.0, 0.0] for n in HHC_HARMONICS})
+        self.target = copy.deepcopy(self.applied)
+        self.n_blades = len(self.applied["offsets_deg"])
+        self._seq = clock_ns()
+        self._links: dict[int, _Link] = {}
+        self._commands: OrderedDict[str, tuple] = OrderedDict()
+        self.commands_applied = 0
+        self.last_command_id = ""
+        self._records: OrderedDict[str, _Recording] = OrderedDict()
+        self._active: _Recording | None = None
+        self._files: dict[str, tuple[str, int, str]] = {}
+        self._subs: dict[int, _Sub] = {}
+        self.accepted: dict[str, int] = {}
+        self.refused: dict[str, int] = {}
+        self.watchdog_armed = False
+        self.watchdog_trips = 0
+        self._last_hb = 0
+        self.revolutions = 0
+        self.rev_index = -1
+        self.plant_time_ns = 0
+        self._period_ns = int(round(1e9 / self._nominal_hz()))
+        self._setup_summary()
+
+    # ------------------------------------------------------------------ set-up
+    def _nominal_hz(self) -> float:
+        try:
+            return float(self.plant.header()["rotor"]["nominal_hz"])
+        except Exception:  # a plant without a header still runs, at the Bo105 speed
+            return 17.5
+
+    def _setup_summary(self) -> None:
+        header = self.plant.header()
+        chans = header.get("channels", [])
+        idx = [i for i, c in enumerate(chans) if re.fullmatch(r"Z\d+", str(c.get("name", "")))]
+        self._z_idx = np.array(idx, dtype=int)
+        self._z_names = [chans[i]["name"] for i in idx]
+        self._z_scale = np.array([float(chans[i].get("scale", 1.0)) for i in idx])
+        self._z_offset = np.array([float(chans[i].get("offset", 0.0)) for i in idx])
+        s = int(header.get("samples_per_rev", 2048))
+        psi = 2 * np.pi * np.arange(s) / s
+        nb = self.n_blades
+        # Projection onto cos/sin of 1/rev and N_b/rev, conventions.md scaling (2/S).
+        self._basis = (2.0 / s) * np.stack([np.cos(psi), np.sin(psi),
+                                            np.cos(nb * psi), np.sin(nb * psi)], axis=1)
+
+    # ------------------------------------------------------------------ framing
+    def _next_seq(self) -> int:
+        self._seq = max(self._seq + 1, self._clock())
+        return self._seq
+
+    def _frame(self, mtype: P.MsgType, payload: dict) -> bytes:
+        return P.encode(self._key, P.Frame(mtype, 0, self._next_seq(), self._clock(), payload))
+
+    def _refuse(self, reason: str, detail: str, *, link=-1, seq=-1, mtype="?", reply=None) -> Handled:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+        return Handled(reply, False, mtype, reason, detail, link, seq)
+
+    # ------------------------------------------------------------------ datagrams
+    def handle(self, data: bytes, addr=None) -> Handled:
+        """Check and serve one datagram.
+
+        Nothing but the refusal counters changes for a datagram that is refused, and
+        one that does not authenticate gets no reply at all (no amplification, no
+        oracle). Authenticated refusals get a NACK with the reason code.
+
+        Parameters
+        ----------
+        data : bytes
+            The datagram.
+        addr : object, optional
+            The sender's address; kept only for stream subscriptions.
+
+        Returns
+        -------
+        Handled
+        """
+        try:
+            frame = P.decode(self._key, data)
+        except P.ProtocolError as exc:
+            head = P.peek_header(data) if len(data) <= P.MAX_DATAGRAM else None
+            link, seq = (head[4], head[5]) if head else (-1, -1)
+            return self._refuse(exc.reason, exc.detail, link=link, seq=seq)
+        name = frame.type.name.lower()
+        link, seq = frame.link_id, frame.seq
+
+        def nack(reason, detail):
+            reply = self._frame(P.MsgType.NACK, {"re": seq, "re_link": link,
+                                                 "reason": reason, "detail": detail})
+            return self._refuse(reason, detail, link=link, seq=seq, mtype=name, reply=reply)
+
+        if frame.type not in P.REQUEST_TYPES:
+            # A reply type sent to the rig: never answer, or two rigs could ping-pong.
+            return self._refuse("unknown", f"{name} is not a request", link=link, seq=seq, mtype=name)
+        if link == 0:
+            return nack("malformed", "link id 0 is the rig's own")
+        now = self._clock()
+        window = int(self.limits.timestamp_window_s * 1e9)
+        if abs(frame.timestamp_ns - now) > window:
+            return nack("stale", f"timestamp {(frame.timestamp_ns - now) / 1e9:+.3f} s from the rig's clock")
+        st = self._links.get(link)
+        if st is not None and seq <= st.last_seq:
+            return nack("replay", f"sequence {seq} not above {st.last_seq}")
+        if st is None:
+            if len(self._links) >= self.limits.max_links and not self._evict_links(now - window):
+                return nack("busy", "link table full")
+            st = _Link(seq, frame.timestamp_ns, float(self.limits.rate_burst), now)
+            self._links[link] = st
+        # The sequence is consumed by every fresh authenticated frame, served or not.
+        st.last_seq = seq
+        st.max_ts = max(st.max_ts, frame.timestamp_ns)
+        st.tokens = min(float(self.limits.rate_burst),
+                        st.tokens + (now - st.tok_ns) * 1e-9 * self.limits.rate_per_s)
+        st.tok_ns = now
+        if st.tokens < 1.0:
+            return nack("rate", f"more than {self.limits.rate_per_s:g} requests/s")
+        st.tokens -= 1.0
+        try:
+            payload = getattr(self, f"_on_{name}")(frame.payload, link, addr, now)
+        except _Refuse as exc:
+            return nack(exc.reason, exc.detail)
+        payload["re"], payload["re_link"] = seq, link
+        self.accepted[name] = self.accepted.get(name, 0) + 1
+        try:
+            reply = self._frame(P.MsgType.ACK, payload)
+        except P.ProtocolError:  # pragma: no cover - replies are sized to fit
+            reply = self._frame(P.MsgType.ACK, {"re": seq, "re_link": link, "truncated": True})
+        return Handled(reply, True, name, "", "", link, seq)
+
+    def _evict_links(self, oldest_ts: int) -> bool:
+        # A link whose newest accepted timestamp is already outside the window can be
+        # forgotten safely: every frame of it that was ever delivered is now stale.
+        old = [k for k, v in self._links.items() if v.max_ts < oldest_ts]
+        for k in old:
+            del self._links[k]
+        return bool(old)
+
+    # ------------------------------------------------------------------ commands
+    def _on_status(self, payload, link, addr, now) -> dict:
+        return self.state()
+
+    def _on_heartbeat(self, payload, link, addr, now) -> dict:
+        arm = payload.get("watchdog", True)
+        if not isinstance(arm, bool):
+            raise _Refuse("malformed", "watchdog must be true or false")
+        self.watchdog_armed = arm
+        self._last_hb = now
+        return {"watchdog": {"armed": self.watchdog_armed, "timeout_s": self.limits.watchdog_s}}
+
+    def _on_stop(self, payload, link, addr, now) -> dict:
+        self.stop()
+        return self.state()
+
+    def _on_set_controls(self, payload, link, addr, now) -> dict:
+        cid = _ident(payload, "command_id")
+        mode = payload.get("mode")
+        if mode not in ("tracking", "hhc"):
+            raise _Refuse("malformed", "mode must be tracking or hhc")
+        n = self.n_blades if mode == "tracking" else 2 * len(HHC_HARMONICS)
+        gamma = _finite_list(payload.get("gamma_deg"), n, "gamma_deg")
+        comp = payload.get("thrust_compensation", self.target.get("thrust_compensation", False))
+        if not isinstance(comp, bool):
+            raise _Refuse("malformed", "thrust_compensation must be true or false")
+        fingerprint = (mode, tuple(gamma), comp)
+        if cid in self._commands:
+            if self._commands[cid] != fingerprint:
+                raise _Refuse("replay", f"command id {cid} was used for different controls")
+            return self._controls_ack(cid, duplicate=True)
+        if self._active is not None:
+            raise _Refuse("busy", f"recording {self._active.record_id} in progress")
+        self._check_limits(mode, gamma)
+        new = copy.deepcopy(self.target)
+        if mode == "tracking":
+            new["offsets_deg"] = gamma
+        else:
+            new["hhc_deg"] = {h: [gamma[2 * i], gamma[2 * i + 1]] for i, h in enumerate(HHC_HARMONICS)}
+        new["thrust_compensation"] = comp
+        step = np.max(np.abs(dynamic_vector(new) - dynamic_vector(self.target)), initial=0.0)
+        if self.limits.max_step_deg > 0 and step > self.limits.max_step_deg + _TOL:
+            raise _Refuse("limit", f"step of {step:.4f} deg exceeds the rig's max step "
+                                   f"{self.limits.max_step_deg:g} deg")
+        self.target = new
+        if self.applied.get("thrust_compensation") != comp:
+            # The compensation is a feed-forward switch in the control software, not an
+            # actuator: it changes at once.
+            self.applied["thrust_compensation"] = comp
+            self.plant.set_controls(copy.deepcopy(self.applied))
+        self._commands[cid] = fingerprint
+        if len(self._commands) > _MAX_COMMAND_IDS:
+            self._commands.popitem(last=False)
+        self.commands_applied += 1
+        self.last_command_id = cid
+        return self._controls_ack(cid, duplicate=False)
+
+    def _controls_ack(self, cid: str, duplicate: bool) -> dict:
+        remaining = float(np.max(np.abs(dynamic_vector(self.target) - dynamic_vector(self.applied)), initial=0.0))
+        return {"command_id": cid, "duplicate": duplicate,
+                "controls": copy.deepcopy(self.applied), "target": copy.deepcopy(self.target),
+                "ramping": remaining > _TOL, "ramp_s": remaining / self.limits.slew_deg_per_s}
+
+    def _check_limits(self, mode: str, gamma: list[float]) -> None:
+        lim = self.limits
+        if mode == "tracking":
+            for b, v in enumerate(gamma, 1):
+                if abs(v) > lim.tracking_max_offset_deg + _TOL:
+                    raise _Refuse("limit", f"offset of blade {b} is {v:+.4f} deg, rig limit "
+                                           f"{lim.tracking_max_offset_deg:g} deg")
+            return
+        for i, n in enumerate(HHC_HARMONICS):
+            c, s = gamma[2 * i], gamma[2 * i + 1]
+            value = {"l1": abs(c) + abs(s), "circle": math.hypot(c, s),
+                     "box": max(abs(c), abs(s))}[lim.hhc_constraint]
+            if value > lim.hhc_max_deg + _TOL:
+                raise _Refuse("limit", f"{n}/rev HHC {lim.hhc_constraint} amplitude {value:.4f} deg, "
+                                       f"rig limit {lim.hhc_max_deg:g} deg")
+
+    def _on_record(self, payload, link, addr, now) -> dict:
+        rid = _ident(payload, "record_id")
+        if rid in self._records:
+            return self._records[rid].report()
+        if self.export_dir is None:
+            raise _Refuse("busy", "this rig has no export folder")
+        tp = _ident(payload, "test_point")
+        revs = payload.get("revs")
+        if isinstance(revs, bool) or not isinstance(revs, int) or not 1 <= revs <= self.limits.max_record_revs:
+            raise _Refuse("malformed", f"revs must be an integer 1..{self.limits.max_record_revs}")
+        if self._active is not None:
+            raise _Refuse("busy", f"recording {self._active.record_id} in progress")
+        rec = _Recording(rid, tp, revs)
+        self._records[rid] = rec
+        if len(self._records) > _MAX_RECORDS:
+            self._records.popitem(last=False)
+        self._active = rec
+        return rec.report()
+
+    def _on_fetch(self, payload, link, addr, now) -> dict:
+        name = payload.get("name")
+        if not isinstance(name, str) or name not in self._files:
+            raise _Refuse("malformed", "no such recording on this rig")
+        off, length = payload.get("offset", 0), payload.get("length", FETCH_CHUNK)
+        if (isinstance(off, bool) or isinstance(length, bool) or not isinstance(off, int)
+                or not isinstance(length, int) or off < 0 or not 1 <= length <= FETCH_CHUNK):
+            raise _Refuse("malformed", f"offset >= 0 and length 1..{FETCH_CHUNK} required")
+        path, size, sha = self._files[name]
+        with open(path, "rb") as fh:
+            fh.seek(off)
+            data = fh.read(length)
+        return {"name": name, "offset": off, "size": size, "sha256": sha,
+                "data": base64.b64encode(data).decode("ascii"), "eof": off + len(data) >= size}
+
+    def _on_subscribe(self, payload, link, addr, now) -> dict:
+        lease = payload.get("lease_s", 10.0)
+        if isinstance(lease, bool) or not isinstance(lease, (int, float)) or not 0 <= lease <= self.limits.max_lease_s:
+            raise _Refuse("malformed", f"lease_s must be 0..{self.limits.max_lease_s:g}")
+        if lease == 0:
+            self._subs.pop(link, None)
+            return {"subscribed": False}
+        if link not in self._subs:
+            self._expire_subs(now)
+            if len(self._subs) >= self.limits.max_subscribers:
+                raise _Refuse("busy", "too many subscribers")
+            self._subs[link] = _Sub(addr, 0)
+        sub = self._subs[link]
+        sub.addr, sub.expires_ns = addr, now + int(lease * 1e9)
+        return {"subscribed": True, "lease_s": float(lease), "signals": self._z_names,
+                "n_blades": self.n_blades}
+
+    def _expire_subs(self, now: int) -> None:
+        for k in [k for k, s in self._subs.items() if s.expires_ns < now]:
+            del self._subs[k]
+
+    # ------------------------------------------------------------------ plant
+    def stop(self) -> None:
+        """All dynamic inputs to zero at once (the STOP command); aborts a recording."""
+        self.plant.stop()
+        zero = np.zeros(self.n_blades + 2 * len(HHC_HARMONICS))
+        self.applied = _with_dynamic(self.applied, zero)
+        self.target = _with_dynamic(self.target, zero)
+        self._abort("stopped")
+
+    def _abort(self, why: str) -> None:
+        if self._active is not None:
+            self._active.state, self._active.error, self._active.parts = "failed", why, []
+            self._active = None
+
+    def _slew(self, dt_s: float) -> None:
+        a, t = dynamic_vector(self.applied), dynamic_vector(self.target)
+        d = t - a
+        m = float(np.max(np.abs(d), initial=0.0))
+        if m <= _TOL:
+            return
+        step = self.limits.slew_deg_per_s * dt_s
+        # Along the straight line, so every component arrives at the same time.
+        new = t if m <= step else a + d * (step / m)
+        self.applied = _with_dynamic(self.applied, new)
+        self.plant.set_controls(copy.deepcopy(self.applied))
+
+    @property
+    def ramping(self) -> bool:
+        """True while the applied controls are still moving towards the target."""
+        return bool(np.max(np.abs(dynamic_vector(self.target) - dynamic_vector(self.applied)),
+                           initial=0.0) > _TOL)
+
+    def step(self, n_revs: int = 1) -> list[tuple[object, bytes]]:
+        """Advance the plant by revolutions, one at a time.
+
+        Per revolution: watchdog, slew, one plant revolution, recording progress and a
+        summary datagram for every subscriber.
+
+        Parameters
+        ----------
+        n_revs : int
+            Revolutions to run.
+
+        Returns
+        -------
+        list of (addr, bytes)
+            Stream datagrams to send.
+        """
+        out = []
+        for _ in range(n_revs):
+            now = self._clock()
+            if self.watchdog_armed and now - self._last_hb > self.limits.watchdog_s * 1e9:
+                self.watchdog_armed = False
+                self.watchdog_trips += 1
+                self.target = _with_dynamic(self.target, np.zeros(self.n_blades + 2 * len(HHC_HARMONICS)))
+                self._abort("watchdog")
+            self._slew(self._period_ns * 1e-9)
+            revs = self.plant.run(1)
+            period = int(np.asarray(revs.period_ns).reshape(-1)[-1])
+            self._period_ns = period if period > 0 else self._period_ns
+            self.revolutions += 1
+            self.rev_index = int(np.asarray(revs.rev_index).reshape(-1)[-1])
+            self.plant_time_ns += self._period_ns
+            self._progress_recording(revs)
+            if self._subs:
+                out.extend(self._stream(revs, now))
+        return out
+
+    def _summary(self, revs) -> dict:
+        counts = np.asarray(revs.counts)[-1]
+        x = counts[:, self._z_idx] * self._z_scale + self._z_offset  # (S, Z) physical
+        coef = self._basis.T @ x  # (4, Z)
+        return {"rev": self.rev_index, "t_pulse_ns": int(np.asarray(revs.t_pulse_ns).reshape(-1)[-1]),
+                "period_ns": self._period_ns, "status": int(np.asarray(revs.status).reshape(-1)[-1]),
+                "signals": self._z_names, "n_blades": self.n_blades,
+                "h1": np.round(coef[:2].T, 4).tolist(), "hN": np.round(coef[2:].T, 4).tolist(),
+                "settled": bool(self.plant.settled) and not self.ramping}
+
+    def _stream(self, revs, now: int) -> list[tuple[object, bytes]]:
+        self._expire_subs(now)
+        base = self._summary(revs)
+        out = []
+        for link, sub in self._subs.items():
+            base["k"], base["link"] = sub.k, link
+            sub.k += 1
+            out.append((sub.addr, self._frame(P.MsgType.SUMMARY, base)))
+        return out
+
+    def _progress_recording(self, revs) -> None:
+        rec = self._active
+        if rec is None:
+            return
+        if rec.state == "settling":
+            if not self.ramping and self.plant.settled:
+                rec.state = "recording"
+                return  # start with the next revolution, fully under the settled controls
+            rec.waited += 1
+            if rec.waited >= self.limits.settle_timeout_revs and not self.ramping:
+                rec.state, rec.settled = "recording", False
+            return
+        rec.parts.append(revs)
+        rec.got += int(np.asarray(revs.counts).shape[0])
+        if rec.got >= rec.revs:
+            try:
+                rec.result = self._write_recording(rec)
+                rec.state = "done"
+            except Exception as exc:  # a failed export must not stop the rig
+                rec.state, rec.error = "failed", f"export failed: {type(exc).__name__}: {exc}"
+            rec.parts = []
+            self._active = None
+
+    def _write_recording(self, rec: _Recording) -> dict:
+        from hhcctl.formats.tedas import write_tdx
+
+        parts = rec.parts
+        cat = {k: np.concatenate([np.asarray(getattr(p, k)).reshape((-1,) + np.asarray(getattr(p, k)).shape[1:])
+                                  for p in parts])[: rec.revs]
+               for k in ("counts", "rev_index", "t_pulse_ns", "period_ns", "status")}
+        header = self.plant.header(test_point=rec.test_point)
+        header["rig"] = {"record_id": rec.record_id, "settled": rec.settled,
+                         "waited_revs": rec.waited, "scenario": self.scenario}
+        os.makedirs(self.export_dir, exist_ok=True)
+        name, k = f"{rec.test_point}.tdx", 1
+        while name in self._files or os.path.exists(os.path.join(self.export_dir, name)):
+            k += 1
+            name = f"{rec.test_point}-{k}.tdx"
+        path = os.path.join(self.export_dir, name)
+        write_tdx(path, header, cat["counts"].astype(np.int16, copy=False), rev_index=cat["rev_index"],
+                  t_pulse_ns=cat["t_pulse_ns"], period_ns=cat["period_ns"], status=cat["status"])
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        size = os.path.getsize(path)
+        self._files[name] = (path, size, h.hexdigest())
+        return {"name": name, "sha256": h.hexdigest(), "size": size,
+                "revolutions": int(cat["counts"].shape[0]), "settled": rec.settled}
+
+    # ------------------------------------------------------------------ report
+    def state(self) -> dict:
+        """What the rig applies now, what it is moving to, and its counters.
+
+        Returns
+        -------
+        dict
+            ``controls`` (header ``controls`` form, applied now), ``target``,
+            ``ramping``, ``settled``, ``counters`` ``{"accepted": {type: n},
+            "refused": {reason: n}}``, ``watchdog``, ``recording``, ``limits``, ...
+        """
+        return {"controls": copy.deepcopy(self.applied), "target": copy.deepcopy(self.target),
+                "ramping": self.ramping, "settled": bool(self.plant.settled) and not self.ramping,
+                "counters": {"accepted": dict(self.accepted), "refused": dict(self.refused)},
+                "commands_applied": self.commands_applied, "last_command_id": self.last_command_id,
+                "watchdog": {"armed": self.watchdog_armed, "timeout_s": self.limits.watchdog_s,
+                             "trips": self.watchdog_trips},
+                "recording": None if self._active is None else self._active.report(),
+                "rev_index": self.rev_index, "revolutions": self.revolutions,
+                "plant_time_s": self.plant_time_ns * 1e-9, "n_blades": self.n_blades,
+                "scenario": self.scenario, "subscribers": len(self._subs),
+                "limits": self.limits.to_dict()}
+
+    def snapshot(self) -> dict:
+        """Everything a refused datagram must leave unchanged (for tests and audits)."""
+        return {"applied": copy.deepcopy(self.applied), "target": copy.deepcopy(self.target),
+                "links": {k: (v.last_seq, v.max_ts) for k, v in self._links.items()},
+                "commands": list(self._commands.items()), "applied_n": self.commands_applied,
+                "records": list(self._records), "subs": sorted(self._subs),
+                "watchdog": (self.watchdog_armed, self._last_hb)}
