@@ -302,7 +302,9 @@ def steady_verdict(c: np.ndarray, s: np.ndarray, sub_windows: int | None = None,
     The used revolutions are cut into ``sub_windows`` consecutive parts. For each
     coefficient pair the largest distance D of a part's mean vector from the window mean
     is compared with the standard error of a part's mean, sigma_m = sqrt((var_c + var_s)
-    / m) (variances within the parts, m revolutions per part). The pair is steady when
+    / m), m revolutions per part, with the revolution-to-revolution variances estimated
+    from successive differences (``mean(diff(c)**2) / 2``) so that a trend does not
+    inflate its own noise estimate. The pair is steady when
     D <= z_crit * sigma_m (no drift beyond noise) or D <= rel_tol * A_n (a drift too small
     to matter for control: a fraction of the harmonic's amplitude).
 
@@ -337,7 +339,10 @@ def steady_verdict(c: np.ndarray, s: np.ndarray, sub_windows: int | None = None,
     mc, ms = cc.mean(axis=1), ss.mean(axis=1)
     gc, gs = mc.mean(axis=0), ms.mean(axis=0)
     drift = np.sqrt((mc - gc) ** 2 + (ms - gs) ** 2).max(axis=0)
-    var_within = (cc.var(axis=1, ddof=1).mean(axis=0) + ss.var(axis=1, ddof=1).mean(axis=0))
+    # Revolution-to-revolution noise from successive differences (von Neumann): a slow
+    # trend or wander barely enters it, so it cannot hide itself in its own noise estimate.
+    var_within = (0.5 * (np.diff(c, axis=0) ** 2).mean(axis=0)
+                  + 0.5 * (np.diff(s, axis=0) ** 2).mean(axis=0))
     sigma_m = np.sqrt(var_within / m)
     tiny = np.finfo(float).tiny
     z = drift / np.maximum(sigma_m, tiny)

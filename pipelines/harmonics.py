@@ -105,9 +105,10 @@ def recursive_coefficients(x: np.ndarray, harmonics) -> tuple[np.ndarray, np.nda
     Returns
     -------
     c, s : ndarray, shape (N - S + 1, len(harmonics), C)
-        Coefficients over the revolution ending at each sample, from sample S-1 on; row
-        ``k*S`` (the last sample of revolution k, counted from row 0 = sample S-1) equals
-        :func:`block_coefficients` of revolution k.
+        Coefficients over the S samples ending at each sample, from sample S-1 on,
+        referred to the absolute azimuth; row ``k*S`` (the last sample of revolution k,
+        counted from row 0 = sample S-1) equals :func:`block_coefficients` of
+        revolution k.
 
     Notes
     -----
@@ -127,11 +128,10 @@ def recursive_coefficients(x: np.ndarray, harmonics) -> tuple[np.ndarray, np.nda
     window = csum[S - 1:].copy()
     window[1:] -= csum[:-S]
     gain = np.where(orders == 0, 1.0 / S, 2.0 / S)[None, :, None]
-    # The window ending at sample m holds samples m-S+1..m: re-reference its phase to
-    # that window's own psi = 0 so every row reads like a block revolution.
-    m0 = (np.arange(S - 1, R * S) - (S - 1)) % S
-    rot = np.exp(2j * np.pi * np.outer(m0, orders) / S)[:, :, None]
-    W = window * rot * gain
+    # The phase uses the absolute azimuth psi_j of each sample, so a window that straddles
+    # two revolutions still reads coefficients in the rotor's azimuth frame: a stationary
+    # signal gives the same coefficients at every sample, as the real-time RHA does.
+    W = window * gain
     return W.real, -W.imag
 
 

@@ -1,0 +1,190 @@
+"""Commands on recordings: ``inspect``, ``analyze``, ``convert``."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+from hhcctl.errors import HhcctlError, InputError
+
+__all__ = ["inspect_cmd", "analyze_cmd", "convert_cmd", "parse_revs", "parse_signals"]
+
+
+def parse_revs(text: str | None) -> slice | None:
+    """Parse ``A:B`` (0-based positions among intact revolutions, B exclusive)."""
+    if text is None:
+        return None
+    try:
+        a, b = text.split(":", 1)
+        start = int(a) if a.strip() else None
+        stop = int(b) if b.strip() else None
+    except ValueError:
+        raise InputError(f"--revs {text!r}: use A:B, A: or :B with whole numbers") from None
+    if (start is not None and start < 0) or (stop is not None and stop < 0):
+        raise InputError(f"--revs {text!r}: positions must be >= 0")
+    if start is not None and stop is not None and stop <= start:
+        raise InputError(f"--revs {text!r}: the end must be after the start")
+    return slice(start, stop)
+
+
+def parse_signals(text: str | None) -> list[str] | None:
+    """Parse a comma-separated signal list (``Z1,Z2`` or ``Fz,Mx``)."""
+    if text is None:
+        return None
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise InputError("--signals is empty")
+    return names
+
+
+def _inspect_doc(rec) -> dict:
+    d = rec.damage
+    h = rec.header
+    return {
+        "file": rec.path,
+        "format": h.get("format"),
+        "version": h.get("version"),
+        "test_point": rec.test_point,
+        "start_utc": rec.start_utc,
+        "samples_per_rev": rec.samples_per_rev,
+        "rotor": h.get("rotor"),
+        "channels": rec.channel_names,
+        "channel_table": [{"name": c.name, "unit": c.unit, "scale": c.scale, "offset": c.offset,
+                           "kind": c.kind, **c.meta} for c in rec.channels],
+        "balance_calibration": rec.calibration is not None,
+        "controls": rec.controls,
+        "revolutions": rec.n_revolutions,
+        "rev_index_range": ([int(rec.rev_index[0]), int(rec.rev_index[-1])]
+                            if rec.n_revolutions else None),
+        "duration_s": float(rec.period_ns.astype(float).sum() / 1e9),
+        "damaged_blocks": d.damaged_blocks,
+        "lost_bytes": d.lost_bytes,
+        "lost_regions": d.lost_regions,
+        "lost_revolutions": d.lost_revolutions,
+        "truncated": d.truncated,
+        "truncated_bytes": d.truncated_bytes,
+        "gaps": d.gaps,
+        "dropped_revolutions": d.dropped_revolutions,
+        "flagged_revolutions": d.flagged_revolutions,
+        "overrange_revolutions": d.overrange_revolutions,
+        "damage": d.summary(),
+    }
+
+
+@click.command("inspect")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document.")
+def inspect_cmd(file, as_json):
+    """Show FILE's header summary and damage report (.tdx or .mcap)."""
+    from hhcctl.formats.recording import open_recording
+
+    doc = _inspect_doc(open_recording(file))
+    if as_json:
+        click.echo(json.dumps(doc, indent=1))
+        return
+    click.echo(f"{doc['file']}: test point {doc['test_point'] or '-'}, started {doc['start_utc']}")
+    rotor = doc["rotor"] or {}
+    click.echo(f"  rotor: {rotor.get('blades')} blades, {rotor.get('nominal_hz')} Hz nominal; "
+               f"{doc['samples_per_rev']} samples/rev")
+    click.echo(f"  channels ({len(doc['channels'])}): {', '.join(doc['channels'])}")
+    click.echo(f"  balance calibration: {'yes' if doc['balance_calibration'] else 'no'}")
+    click.echo(f"  revolutions: {doc['revolutions']} intact, {doc['duration_s']:.2f} s")
+    click.echo(f"  damage: {doc['damage']}")
+    if doc["flagged_revolutions"]:
+        shown = ", ".join(map(str, doc["flagged_revolutions"][:20]))
+        more = " ..." if len(doc["flagged_revolutions"]) > 20 else ""
+        click.echo(f"  flagged rev_index: {shown}{more}")
+
+
+def _print_table(res) -> None:
+    steady = "steady" if res.steady else "NOT steady"
+    click.echo(f"{res.file}: test point {res.test_point or '-'}, {res.revolutions_used} of "
+               f"{res.revolutions_total} revolutions used, {steady}, rotor {res.rotor_hz:.3f} Hz")
+    if any(res.excluded.values()):
+        why = ", ".join(f"{v} {k}" for k, v in res.excluded.items() if v)
+        click.echo(f"  left out: {why}")
+    click.echo(f"  {'signal':<8}{'n':>3}{'cos':>13}{'sin':>13}{'amp':>13}{'std cos':>11}"
+               f"{'std sin':>11}  unit")
+    for sig in res.signals:
+        for n in res.harmonics:
+            st = res.stats(sig, n)
+            flag = "" if res.steady_by[(sig, n)] else "  drifting"
+            click.echo(f"  {sig:<8}{n:>3}{st.c:>13.4f}{st.s:>13.4f}{st.amp:>13.4f}"
+                       f"{st.std_c:>11.4f}{st.std_s:>11.4f}  {res.units.get(sig, '')}{flag}")
+    for msg in res.unsteady():
+        click.echo(f"  not steady: {msg}")
+    for t in res.interference:
+        worst = max(t.error_per_rev.items(), key=lambda kv: kv[1])
+        click.echo(f"  interference on {t.channel}: {t.freq_hz:.2f} Hz ({t.freq_per_rev:.3f}/rev), "
+                   f"amplitude {t.amplitude:.4g}, per-rev error up to {worst[1]:.3g} at {worst[0]}/rev, "
+                   f"in the window mean {t.error_mean[worst[0]]:.3g}")
+
+
+@click.command("analyze")
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--harmonics", default="0-5", show_default=True,
+              help="Orders n: a range 0-5, a list 1,4, or both 1,3-5.")
+@click.option("--signals", help="Comma-separated channels and/or hub loads (Z1,Z2 or Fz,Mx).")
+@click.option("--hub", is_flag=True, help="Add hub loads Fx, Fy, Fz, Mx, My via the balance calibration.")
+@click.option("--revs", help="Revolutions A:B (0-based positions among intact ones, B exclusive).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document.")
+def analyze_cmd(files, harmonics, signals, hub, revs, as_json):
+    """Harmonic analysis (n/rev coefficients, window statistics, steady verdict) of FILES.
+
+    A file that cannot be read is reported on stderr and the others are still analysed;
+    the exit code is then 2.
+    """
+    from hhcctl.pipelines.analysis import analyze
+    from hhcctl.pipelines.harmonics import parse_harmonics
+
+    orders = parse_harmonics(harmonics)
+    sigs = parse_signals(signals)
+    sl = parse_revs(revs)
+    results, errors = [], []
+    show_bar = not as_json and len(files) > 1 and sys.stderr.isatty()
+    with click.progressbar(files, label="analysing", file=sys.stderr) if show_bar else _plain(files) as items:
+        for f in items:
+            try:
+                results.append(analyze(f, harmonics=orders, signals=sigs, hub=hub, revs=sl))
+            except HhcctlError as exc:
+                errors.append((f, exc))
+                click.echo(f"hhcctl: error: {exc}", err=True)
+    if as_json:
+        doc = {"recordings": [r.to_json() for r in results]}
+        if errors:
+            doc["errors"] = [{"file": str(f), "error": str(e)} for f, e in errors]
+        click.echo(json.dumps(doc, indent=1))
+    else:
+        for r in results:
+            _print_table(r)
+    if errors:
+        sys.exit(max(e.exit_code for _, e in errors))
+
+
+class _plain:
+    """A stand-in for click.progressbar when no bar is shown."""
+
+    def __init__(self, items):
+        self.items = items
+
+    def __enter__(self):
+        return self.items
+
+    def __exit__(self, *exc):
+        return False
+
+
+@click.command("convert")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="The MCAP archive to write.")
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd",
+              show_default=True, help="Chunk compression.")
+def convert_cmd(file, output, compression):
+    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on."""
+    from hhcctl.formats.mcap_archive import write_mcap
+
+    res = write_mcap(file, output, compression=compression)
+    click.echo(f"{output}: {getattr(res, 'revolutions', '?')} revolutions, {compression}")

@@ -1,0 +1,171 @@
+"""analyze(): window statistics, exclusion, steady verdict, interference, hub loads."""
+
+import pickle
+
+import numpy as np
+import pytest
+
+from hhcctl.errors import InputError
+from hhcctl.formats.tedas import write_tdx
+from hhcctl.pipelines.analysis import analyze, parse_label
+
+from tdx_bytes import header_dict
+
+S = 512
+
+
+def make(tmp_path, x, name="r.tdx", scale=0.01, status=None, rev_index=None, **hdr):
+    C = x.shape[2]
+    names = hdr.pop("names", [f"Z{i + 1}" for i in range(C)])
+    h = header_dict(x.shape[1], channels=names, scale=scale, **hdr)
+    counts = np.clip(np.round(x / scale), -32768, 32767).astype(np.int16)
+    return write_tdx(tmp_path / name, h, counts, status=status, rev_index=rev_index)
+
+
+def tone(R, f_rev, amp, phase=0.0, S=S):
+    t = np.arange(R)[:, None] + np.arange(S)[None, :] / S
+    return amp * np.cos(2 * np.pi * f_rev * t + phase)
+
+
+def test_stats_mean_std_se(tmp_path):
+    rng = np.random.default_rng(0)
+    R = 64
+    psi = 2 * np.pi * np.arange(S) / S
+    x = (50 * np.cos(psi) + 20 * np.sin(psi))[None, :, None] + rng.normal(0, 2.0, (R, S, 1))
+    res = analyze(make(tmp_path, x), harmonics=[1], interference=False)
+    st = res.stats("Z1", 1)
+    assert st.c == pytest.approx(50, abs=0.05) and st.s == pytest.approx(20, abs=0.05)
+    assert st.amp == pytest.approx(np.hypot(50, 20), abs=0.05)
+    # white noise sigma: per-revolution coefficient std = sigma * sqrt(2/S)
+    assert st.std_c == pytest.approx(2.0 * np.sqrt(2 / S), rel=0.25)
+    assert st.se_c == pytest.approx(st.std_c / 8)
+    assert st.count == 64 and res.steady
+    np.testing.assert_allclose(res.vector(["Z1.1c", "Z1.1s"]), [st.c, st.s])
+    np.testing.assert_allclose(res.variance(["Z1.1s"]), [st.se_s ** 2])
+    # picklable result for distributed use
+    assert pickle.loads(pickle.dumps(res)).stats("Z1", 1) == st
+
+
+def test_flagged_and_saturated_revolutions_left_out(tmp_path):
+    R = 12
+    psi = 2 * np.pi * np.arange(S) / S
+    x = np.tile((10 * np.cos(psi))[None, :, None], (R, 1, 2))
+    x[3, 10, 1] = 1e6  # clipped to +32767 counts on Z2
+    x[3, 10, 0] = 0
+    status = np.zeros(R, np.uint16)
+    status[7] = 2  # pulse interpolated
+    p = make(tmp_path, x, status=status)
+    res = analyze(p, harmonics=[1], interference=False)
+    assert res.revolutions_used == 10
+    assert res.excluded == {"status": 2, "overrange": 0, "gap": 0} or res.excluded["status"] == 2
+    # over-range on Z2 only matters when Z2 is analysed: rev 3 carries status bit 0 too
+    assert 3 not in res.used_rev_index.tolist() and 7 not in res.used_rev_index.tolist()
+    assert res.stats("Z1", 1).c == pytest.approx(10, abs=0.01)
+
+
+def test_revs_selection_and_errors(tmp_path):
+    x = np.zeros((10, S, 1))
+    p = make(tmp_path, x)
+    assert analyze(p, harmonics=[0], revs=slice(2, 6), interference=False).revolutions_used == 4
+    with pytest.raises(InputError, match="no revolutions"):
+        analyze(p, harmonics=[0], revs=slice(20, 30))
+    with pytest.raises(InputError, match="no signal"):
+        analyze(p, signals=["Q9"])
+    with pytest.raises(InputError, match="calibration"):
+        analyze(p, hub=True)
+
+
+def test_transient_is_not_steady(tmp_path):
+    rng = np.random.default_rng(1)
+    R = 48
+    psi = 2 * np.pi * np.arange(S) / S
+    amp = 100 + 30 * np.exp(-np.arange(R) / 6.0)  # a decaying transient after a control change
+    x = amp[:, None, None] * np.cos(psi)[None, :, None] + rng.normal(0, 1.0, (R, S, 1))
+    p = make(tmp_path, x)
+    res = analyze(p, harmonics=[1], interference=False)
+    assert not res.steady
+    assert res.drift_z[0, 0] > 10
+    assert "drifts" in res.unsteady()[0]
+    # the settled tail is steady
+    assert analyze(p, harmonics=[1], revs=slice(32, None), interference=False).steady
+
+
+def test_random_walk_drift_detected_but_white_noise_is_steady(tmp_path):
+    rng = np.random.default_rng(2)
+    R = 64
+    psi = 2 * np.pi * np.arange(S) / S
+    walk = 100 + np.cumsum(rng.normal(0, 3.0, R))  # recirculation-like wander of 4/rev
+    x = walk[:, None, None] * np.cos(4 * psi)[None, :, None] + rng.normal(0, 1.0, (R, S, 1))
+    assert not analyze(make(tmp_path, x, "w.tdx"), harmonics=[4], interference=False).steady
+    x = 100 * np.cos(4 * psi)[None, :, None] + rng.normal(0, 20.0, (R, S, 1))
+    assert analyze(make(tmp_path, x, "n.tdx", scale=0.05), harmonics=[4], interference=False).steady
+
+
+def test_mains_interference_detected_with_its_harmonic_error(tmp_path):
+    rng = np.random.default_rng(4)
+    R = 40
+    psi = 2 * np.pi * np.arange(S) / S
+    x = np.zeros((R, S, 2))
+    x[:, :, :] = (20 * np.cos(psi) + 5 * np.sin(3 * psi))[None, :, None]
+    x[:, :, 1] += tone(R, 50 / 17.5, 4.0, 0.4)
+    x += rng.normal(0, 0.3, x.shape)
+    res = analyze(make(tmp_path, x), harmonics=[1, 3, 4])
+    assert [t.channel for t in res.interference] == ["Z2"]
+    t = res.interference[0]
+    assert t.freq_hz == pytest.approx(50.0, abs=0.2)
+    assert t.freq_per_rev == pytest.approx(2.857, abs=0.01)
+    assert t.amplitude == pytest.approx(4.0, rel=0.03)
+    # 2.857/rev puts most of its error into 3/rev, and the per-rev error is what the
+    # per-revolution 3/rev coefficients of Z2 scatter by (Z1 has no tone).
+    assert t.error_per_rev[3] > t.error_per_rev[1] and t.error_per_rev[3] > t.error_per_rev[4]
+    st = res.stats("Z2", 3)
+    scatter = np.sqrt(st.std_c ** 2 + st.std_s ** 2)
+    assert scatter == pytest.approx(t.error_per_rev[3], rel=0.1)
+    # the window-mean error it reports is the actual bias of the mean
+    bias = np.hypot(st.c - res.stats("Z1", 3).c, st.s - res.stats("Z1", 3).s)
+    assert bias == pytest.approx(t.error_mean[3], abs=0.05)
+
+
+def test_no_false_interference_on_clean_orders(tmp_path):
+    rng = np.random.default_rng(5)
+    psi = 2 * np.pi * np.arange(S) / S
+    x = (20 * np.cos(psi) + 8 * np.cos(4 * psi + 1))[None, :, None] + rng.normal(0, 0.5, (32, S, 1))
+    assert analyze(make(tmp_path, x), harmonics=[1, 4]).interference == []
+
+
+def test_hub_loads_through_calibration(tmp_path):
+    rng = np.random.default_rng(6)
+    R = 16
+    psi = 2 * np.pi * np.arange(S) / S
+    names = ["Z1", "Z2", "X1"]
+    amps = np.array([[10, 3], [4, -2], [7, 1]])  # per transducer (1c, 1s)
+    x = np.zeros((R, S, 3))
+    for i, (a, b) in enumerate(amps):
+        x[:, :, i] = 50 * (i + 1) + a * np.cos(psi) + b * np.sin(psi)
+    x += rng.normal(0, 0.2, x.shape)
+    C = rng.normal(size=(6, 3))
+    bal = {"loads": ["Fx", "Fy", "Fz", "Mx", "My", "Mz"], "transducers": names,
+           "calibration": C.tolist()}
+    p = make(tmp_path, x, names=names, balance=bal)
+    res = analyze(p, harmonics=[0, 1], hub=True, signals=["Z1"], interference=False)
+    assert res.signals == ["Z1", "Fx", "Fy", "Fz", "Mx", "My"]
+    tc = np.array([res.stats(n, 1).c for n in names]) if False else None
+    full = analyze(p, harmonics=[0, 1], interference=False)
+    tr_c = np.array([full.stats(n, 1).c for n in names])
+    tr_0 = np.array([full.stats(n, 0).c for n in names])
+    for k, load in enumerate(["Fx", "Fy", "Fz", "Mx", "My"]):
+        assert res.stats(load, 1).c == pytest.approx(C[k] @ tr_c, abs=1e-9)
+        assert res.stats(load, 0).c == pytest.approx(C[k] @ tr_0, abs=1e-9)
+    assert res.units["Fz"] == "N" and res.units["Mx"] == "N*m"
+
+
+@pytest.mark.parametrize("label, out", [("Z1.1c", ("Z1", 1, "c")), ("Fz.4s", ("Fz", 4, "s")),
+                                        ("Fz.0", ("Fz", 0, "c")), ("a.b.2c", ("a.b", 2, "c"))])
+def test_parse_label(label, out):
+    assert parse_label(label) == out
+
+
+@pytest.mark.parametrize("label", ["Z1", "Z1.xs", "Z1.0s", "Z1.-1c"])
+def test_parse_label_rejects(label):
+    with pytest.raises(InputError):
+        parse_label(label)

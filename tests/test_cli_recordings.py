@@ -1,0 +1,126 @@
+"""CLI: inspect, analyze; one-line errors with exit codes, never a traceback."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hhcctl.cli import COMMANDS, cli
+from hhcctl.formats.tedas import write_tdx
+
+from tdx_bytes import header_dict
+
+CORPUS = Path(__file__).parent / "data" / "tedas-conformance"
+
+
+def run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+@pytest.fixture
+def rec(tmp_path):
+    S = 256
+    psi = 2 * np.pi * np.arange(S) / S
+    x = (1000 + 300 * np.cos(psi) - 120 * np.sin(psi) + 50 * np.cos(4 * psi))
+    counts = np.tile(np.round(x / 0.05).astype(np.int16)[None, :, None], (16, 1, 2))
+    return write_tdx(tmp_path / "r.tdx", header_dict(S, channels=("Z1", "Z2"), scale=0.05), counts)
+
+
+def test_help_lists_every_available_command_with_purpose():
+    r = run("--help")
+    assert r.exit_code == 0
+    for name in ("inspect", "analyze", "convert"):
+        assert name in r.output
+        assert COMMANDS[name][2] in r.output
+
+
+def test_version():
+    r = run("--version")
+    assert r.exit_code == 0 and "hhcctl" in r.output
+
+
+def test_inspect_json_keys():
+    r = run("inspect", CORPUS / "bad_block_crc.tdx", "--json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    for key in ("samples_per_rev", "channels", "revolutions", "damaged_blocks", "lost_bytes",
+                "truncated", "gaps", "flagged_revolutions"):
+        assert key in doc
+    assert doc["revolutions"] == 8 and doc["damaged_blocks"] == 2
+    assert doc["channels"] == ["Z1", "Z2", "Z3", "Z4"]
+    doc = json.loads(run("inspect", CORPUS / "overrange.tdx", "--json").output)
+    assert doc["flagged_revolutions"] == [2, 4]
+
+
+def test_inspect_text(rec):
+    r = run("inspect", rec)
+    assert r.exit_code == 0 and "16 intact" in r.output and "intact" in r.output
+
+
+def test_analyze_json_schema(rec):
+    r = run("analyze", rec, "--harmonics", "0,1,4", "--signals", "Z1", "--json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    (one,) = doc["recordings"]
+    for key in ("file", "test_point", "controls", "revolutions", "steady", "harmonics",
+                "interference"):
+        assert key in one
+    assert set(one["revolutions"]) >= {"total", "used", "excluded"}
+    h = one["harmonics"]["Z1"]
+    assert set(h) == {"0", "1", "4"}
+    assert set(h["1"]) >= {"c", "s", "amp", "std_c", "std_s"}
+    assert h["1"]["c"] == pytest.approx(300, abs=0.05)
+    assert h["1"]["s"] == pytest.approx(-120, abs=0.05)
+    assert h["0"]["c"] == pytest.approx(1000, abs=0.05)
+    assert one["test_point"] == "TP1"
+
+
+def test_analyze_table_and_revs(rec):
+    r = run("analyze", rec, "--harmonics", "1", "--revs", "2:10")
+    assert r.exit_code == 0
+    assert "8 of 8 revolutions used" in r.output and "Z2" in r.output
+
+
+@pytest.mark.parametrize("args, needle, code", [
+    (["analyze", "{missing}"], "no such file", 2),
+    (["analyze", CORPUS / "reject_magic.tdx"], "wrong magic", 2),
+    (["analyze", CORPUS / "reject_header_crc.tdx"], "header_crc", 2),
+    (["analyze", CORPUS / "reject_empty.tdx"], "empty file", 2),
+    (["analyze", "{rec}", "--harmonics", "x"], "bad harmonic selection", 2),
+    (["analyze", "{rec}", "--signals", "Q1"], "no signal Q1", 2),
+    (["analyze", "{rec}", "--hub"], "calibration", 2),
+    (["analyze", "{rec}", "--revs", "5"], "--revs", 2),
+    (["inspect", CORPUS / "reject_missing_keys.tdx"], "required key missing", 2),
+    (["inspect", "{dir}"], "directory", 2),
+    (["nosuchcommand"], "No such command", 2),
+])
+def test_errors_are_one_line_with_exit_code(args, needle, code, rec, tmp_path):
+    subs = {"{missing}": str(tmp_path / "missing.tdx"), "{rec}": str(rec), "{dir}": str(tmp_path)}
+    args = [subs.get(str(a), a) for a in args]
+    r = run(*args)
+    assert r.exit_code == code, r.output
+    lines = [l for l in r.output.splitlines() if l.strip()]
+    assert len(lines) == 1, r.output
+    assert needle in lines[0] and lines[0].startswith("hhcctl: error:")
+    assert "Traceback" not in r.output
+
+
+def test_analyze_many_keeps_good_files(rec, tmp_path):
+    r = run("analyze", rec, tmp_path / "gone.tdx", "--harmonics", "1", "--json")
+    assert r.exit_code == 2
+    out = r.stdout if hasattr(r, "stdout") else r.output
+    doc = json.loads(out[out.index("{"):])
+    assert len(doc["recordings"]) == 1 and doc["errors"][0]["file"].endswith("gone.tdx")
+
+
+def test_console_script_runs_without_traceback(tmp_path):
+    """The installed entry point, as a user meets it."""
+    p = subprocess.run([sys.executable, "-m", "hhcctl.cli", "analyze", str(tmp_path / "x.tdx")],
+                       capture_output=True, text=True)
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "no such file" in p.stderr
+    assert "Traceback" not in p.stderr
