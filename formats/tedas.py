@@ -17,7 +17,7 @@ import json
 import mmap
 import os
 import struct
-import tempfile
+import secrets
 import zlib
 from pathlib import Path
 
@@ -448,9 +448,10 @@ class TdxWriter:
         self._next_index = 0
         self._next_t = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".part",
-                                         dir=self.path.parent)
-        self._f = os.fdopen(fd, "wb")
+        # A unique temporary name beside the target; opened with the usual umask-derived
+        # mode (mkstemp would make every recording private to its writer).
+        self._tmp = str(self.path.parent / f".{self.path.name}.{os.getpid()}.{secrets.token_hex(4)}.part")
+        self._f = open(self._tmp, "xb")
         self._f.write(raw)
         self.revolutions = 0
 

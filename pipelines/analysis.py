@@ -264,7 +264,7 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     """Analysis defaults (documented in docs/analysis.md)."""
 
     #: Bytes of float64 samples per chunk read from the file.
-    ANALYSIS_CHUNK_BYTES = 64 * 1024 * 1024
+    ANALYSIS_CHUNK_BYTES = 16 * 1024 * 1024
     #: Consecutive parts the used revolutions are cut into for the steady verdict.
     STEADY_SUB_WINDOWS = 4
     #: Drift beyond this many standard errors of a part's mean is significant.
