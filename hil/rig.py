@@ -24,7 +24,7 @@ import os
 import re
 import sys
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -32,11 +32,13 @@ import numpy as np
 from hhcctl.errors import InputError
 from hhcctl.hil import protocol as P
 
-__all__ = ["RigLimits", "Handled", "Rig", "HHC_HARMONICS", "dynamic_vector"]
+__all__ = ["RigLimits", "Handled", "Rig", "HHC_HARMONICS", "LIMIT_TOL_DEG", "dynamic_vector", "hhc_form"]
 
 HHC_HARMONICS = ("2", "3", "4", "5")
 _ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
 _TOL = 1e-9
+#: Numerical slack on limit checks, deg: a solver's answer exactly on a limit passes.
+LIMIT_TOL_DEG = 1e-6
 #: Largest raw chunk of a recording in one FETCH reply (base64 grows it by 4/3).
 FETCH_CHUNK = 8192
 _MAX_COMMAND_IDS = 4096
@@ -242,6 +244,19 @@ def dynamic_vector(controls: dict) -> np.ndarray:
                     dtype=float)
 
 
+def hhc_form(c: float, s: float, constraint: str) -> float:
+    """The limited quantity of one harmonic's ``(cos, sin)`` pair, deg.
+
+    ``"l1"``: ``|c| + |s|`` (the source paper's linear form); ``"circle"``:
+    ``sqrt(c^2 + s^2)``; ``"box"``: ``max(|c|, |s|)``.
+    """
+    if constraint == "l1":
+        return abs(c) + abs(s)
+    if constraint == "circle":
+        return math.hypot(c, s)
+    return max(abs(c), abs(s))
+
+
 def _with_dynamic(controls: dict, vec: np.ndarray) -> dict:
     out = copy.deepcopy(controls)
     nb = len(controls["offsets_deg"])
@@ -306,6 +321,10 @@ class Rig:
         self._commands: OrderedDict[str, tuple] = OrderedDict()
         self.commands_applied = 0
         self.last_command_id = ""
+        #: Command ids in the order they were applied (bounded), for audits.
+        self.history: deque[str] = deque(maxlen=1024)
+        #: Extra state the server reports (speed, address); plain values only.
+        self.info: dict = {}
         self._records: OrderedDict[str, _Recording] = OrderedDict()
         self._active: _Recording | None = None
         self._files: dict[str, tuple[str, int, str]] = {}
@@ -475,7 +494,7 @@ class Rig:
             new["hhc_deg"] = {h: [gamma[2 * i], gamma[2 * i + 1]] for i, h in enumerate(HHC_HARMONICS)}
         new["thrust_compensation"] = comp
         step = np.max(np.abs(dynamic_vector(new) - dynamic_vector(self.target)), initial=0.0)
-        if self.limits.max_step_deg > 0 and step > self.limits.max_step_deg + _TOL:
+        if self.limits.max_step_deg > 0 and step > self.limits.max_step_deg + LIMIT_TOL_DEG:
             raise _Refuse("limit", f"step of {step:.4f} deg exceeds the rig's max step "
                                    f"{self.limits.max_step_deg:g} deg")
         self.target = new
@@ -489,6 +508,7 @@ class Rig:
             self._commands.popitem(last=False)
         self.commands_applied += 1
         self.last_command_id = cid
+        self.history.append(cid)
         return self._controls_ack(cid, duplicate=False)
 
     def _controls_ack(self, cid: str, duplicate: bool) -> dict:
@@ -501,15 +521,14 @@ class Rig:
         lim = self.limits
         if mode == "tracking":
             for b, v in enumerate(gamma, 1):
-                if abs(v) > lim.tracking_max_offset_deg + _TOL:
+                if abs(v) > lim.tracking_max_offset_deg + LIMIT_TOL_DEG:
                     raise _Refuse("limit", f"offset of blade {b} is {v:+.4f} deg, rig limit "
                                            f"{lim.tracking_max_offset_deg:g} deg")
             return
         for i, n in enumerate(HHC_HARMONICS):
             c, s = gamma[2 * i], gamma[2 * i + 1]
-            value = {"l1": abs(c) + abs(s), "circle": math.hypot(c, s),
-                     "box": max(abs(c), abs(s))}[lim.hhc_constraint]
-            if value > lim.hhc_max_deg + _TOL:
+            value = hhc_form(c, s, lim.hhc_constraint)
+            if value > lim.hhc_max_deg + LIMIT_TOL_DEG:
                 raise _Refuse("limit", f"{n}/rev HHC {lim.hhc_constraint} amplitude {value:.4f} deg, "
                                        f"rig limit {lim.hhc_max_deg:g} deg")
 
@@ -727,7 +746,8 @@ class Rig:
                 "rev_index": self.rev_index, "revolutions": self.revolutions,
                 "plant_time_s": self.plant_time_ns * 1e-9, "n_blades": self.n_blades,
                 "scenario": self.scenario, "subscribers": len(self._subs),
-                "limits": self.limits.to_dict()}
+                "recent_commands": list(self.history)[-16:],
+                "limits": self.limits.to_dict(), **self.info}
 
     def snapshot(self) -> dict:
         """Everything a refused datagram must leave unchanged (for tests and audits)."""

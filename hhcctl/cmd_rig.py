@@ -1,0 +1,186 @@
+"""``hhcctl keygen``, ``hhcctl rig serve|status|watch``, ``hhcctl push``, ``hhcctl record``."""
+
+from __future__ import annotations
+
+import getpass
+import json
+import logging
+import os
+import sys
+
+import click
+
+from hhcctl.errors import InputError
+
+__all__ = ["keygen_cmd", "rig_cmd", "push_cmd", "record_cmd"]
+
+
+def _rig_options(func):
+    func = click.option("--timeout", "timeout_s", type=float, default=5.0, show_default=True,
+                        help="Total time per request, retries included (s).")(func)
+    func = click.option("--key", "key_path", required=True, type=click.Path(dir_okay=False),
+                        help="Pre-shared key file (mode 0600).")(func)
+    func = click.option("--rig", "rig", required=True, metavar="HOST:PORT", help="The rig's address.")(func)
+    return func
+
+
+def _client(rig: str, key_path: str, timeout_s: float):
+    from hhcctl.hil.client import RigClient
+    from hhcctl.hil.keys import load_key
+
+    if not timeout_s > 0:
+        raise InputError(f"--timeout must be > 0, got {timeout_s}")
+    return RigClient(rig, load_key(key_path), timeout_s=timeout_s, retry_s=min(0.2, timeout_s / 4))
+
+
+@click.command("keygen")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Key file to write.")
+@click.option("--force", is_flag=True, help="Replace an existing key file.")
+def keygen_cmd(output, force):
+    """Write a new pre-shared rig key (32 random bytes, mode 0600)."""
+    from hhcctl.hil.keys import generate_key
+
+    click.echo(f"wrote {generate_key(output, overwrite=force)} (32 bytes, mode 0600)")
+
+
+@click.group("rig")
+def rig_cmd():
+    """Run the META rig emulator, or query a rig's state."""
+
+
+@rig_cmd.command("serve")
+@click.option("--scenario", required=True, help="Plant scenario name.")
+@click.option("--key", "key_path", required=True, type=click.Path(dir_okay=False), help="Pre-shared key file.")
+@click.option("--bind", default="127.0.0.1", show_default=True, help="Address to bind.")
+@click.option("--port", default=47011, show_default=True, type=click.IntRange(0, 65535))
+@click.option("--limits", "limits_path", type=click.Path(dir_okay=False), help="Rig limits TOML.")
+@click.option("--export", "export_dir", default="rig-export", show_default=True,
+              type=click.Path(file_okay=False), help="Folder for recordings.")
+@click.option("--speed", default=1.0, show_default=True, type=float, help="Plant speed / real time.")
+@click.option("--seed", type=int, default=None, help="Plant noise seed.")
+@click.option("--duration", "duration_s", type=float, default=None, help="Serve this long (s), then exit.")
+@click.option("--log", "log_path", type=click.Path(dir_okay=False), help="Datagram log file (default stderr).")
+def serve_cmd(scenario, key_path, bind, port, limits_path, export_dir, speed, seed, duration_s, log_path):
+    """Run the META rig emulator on UDP (loopback by default)."""
+    from hhcctl.hil.server import RigServer, make_rig
+
+    if not speed > 0:
+        raise InputError(f"--speed must be > 0, got {speed}")
+    handler = logging.FileHandler(log_path) if log_path else logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
+    logger = logging.getLogger("hhcctl.hil.server")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    rig = make_rig(scenario, key_path, limits=limits_path, export_dir=export_dir, seed=seed)
+    server = RigServer(rig, bind=bind, port=port, speed=speed)
+    host, p = server.address
+    click.echo(f"rig emulator: scenario {scenario}, {host}:{p}, speed {speed:g}x, export {export_dir}", err=True)
+    try:
+        server.serve(duration_s)
+    except KeyboardInterrupt:  # pragma: no cover - interactive
+        pass
+    finally:
+        server.close()
+
+
+def _fmt_controls(c: dict) -> str:
+    off = " ".join(f"{v:+.3f}" for v in c.get("offsets_deg", []))
+    hhc = " ".join(f"{n}:[{v[0]:+.3f},{v[1]:+.3f}]" for n, v in sorted(c.get("hhc_deg", {}).items()))
+    return (f"theta0 {c.get('theta0_deg', 0):.3f}  offsets [{off}]  hhc {hhc}  "
+            f"thrust compensation {'on' if c.get('thrust_compensation') else 'off'}")
+
+
+@rig_cmd.command("status")
+@_rig_options
+@click.option("--json", "as_json", is_flag=True, help="Print the state report as JSON.")
+def status_cmd(rig, key_path, timeout_s, as_json):
+    """Show what the rig applies now and its datagram counters."""
+    with _client(rig, key_path, timeout_s) as client:
+        st = client.status()
+    if as_json:
+        click.echo(json.dumps(st.to_json(), indent=2, sort_keys=True))
+        return
+    click.echo(f"applied: {_fmt_controls(st.controls)}")
+    if st.raw.get("ramping"):
+        click.echo(f"target:  {_fmt_controls(st.target)}  (ramping)")
+    click.echo(f"settled: {st.raw.get('settled')}  rev {st.raw.get('rev_index')}  "
+               f"last command {st.raw.get('last_command_id') or '-'}")
+    acc = ", ".join(f"{k} {v}" for k, v in sorted(st.counters.get("accepted", {}).items())) or "none"
+    ref = ", ".join(f"{k} {v}" for k, v in sorted(st.counters.get("refused", {}).items())) or "none"
+    click.echo(f"accepted: {acc}\nrefused: {ref}")
+
+
+@rig_cmd.command("watch")
+@_rig_options
+@click.option("--duration", "duration_s", type=float, default=None, help="Watch this long (s).")
+def watch_cmd(rig, key_path, timeout_s, duration_s):
+    """Live 1/rev display of the Z transducers from the rig's stream."""
+    import math
+
+    with _client(rig, key_path, timeout_s) as client:
+        lost = 0
+        try:
+            for s in client.summaries(duration_s):
+                lost += s["lost"]
+                cells = "  ".join(f"{name} {math.hypot(*h):7.1f} N @{math.degrees(math.atan2(h[1], h[0])):+6.1f}"
+                                  for name, h in zip(s["signals"], s["h1"]))
+                nb = "  ".join(f"{math.hypot(*h):6.1f}" for h in s["hN"])
+                click.echo(f"rev {s['rev']:7d}  1/rev {cells}  {s['n_blades']}/rev {nb}"
+                           f"{'' if s['settled'] else '  (transient)'}{f'  lost {lost}' if lost else ''}")
+        except KeyboardInterrupt:  # pragma: no cover - interactive
+            pass
+
+
+@click.command("push")
+@click.argument("proposal_path", metavar="PROPOSAL.json", type=click.Path(dir_okay=False))
+@_rig_options
+@click.option("--yes", is_flag=True, help="Approve without asking (scripts).")
+@click.option("--operator", default=None, help="Operator name for the journal (default: login name).")
+@click.option("--journal", "journal_path", default="hhcctl-journal.jsonl", show_default=True,
+              type=click.Path(dir_okay=False), help="Journal of pushes (JSON lines).")
+def push_cmd(proposal_path, rig, key_path, timeout_s, yes, operator, journal_path):
+    """Show a proposal, ask the operator and send it to the rig."""
+    from hhcctl.hil.client import push
+
+    if operator is None:
+        try:
+            operator = getpass.getuser()
+        except Exception:  # pragma: no cover - no login name in some containers
+            operator = os.environ.get("USER", "unknown")
+
+    def confirm(text: str) -> bool:
+        click.echo(text)
+        if yes:
+            click.echo("Apply to rig? [y/N]: y (--yes)")
+            return True
+        return click.confirm("Apply to rig?", default=False)
+
+    with _client(rig, key_path, timeout_s) as client:
+        res = push(client, proposal_path, operator=operator, journal=journal_path, confirm=confirm)
+    if res.declined:
+        click.echo("not applied (declined)")
+        return
+    dup = " (already applied earlier: not applied twice)" if res.duplicate else ""
+    click.echo(f"rig acknowledged command {res.command_id}{dup}")
+    click.echo(f"rig applies now: {_fmt_controls(res.controls)}")
+    if res.ramping:
+        click.echo(f"ramping to:      {_fmt_controls(res.target)}")
+
+
+@click.command("record")
+@_rig_options
+@click.option("--revs", required=True, type=click.IntRange(1, None), help="Revolutions to record.")
+@click.option("--test-point", "test_point", required=True, help="Test point id (file name on the rig).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Local .tdx to write.")
+@click.option("--wait", "wait_s", type=float, default=None, help="Total wait for the recording (s).")
+def record_cmd(rig, key_path, timeout_s, revs, test_point, output, wait_s):
+    """Ask the rig to record N revolutions and fetch the file."""
+    from hhcctl.hil.client import record
+
+    with _client(rig, key_path, timeout_s) as client:
+        res = record(client, revs, test_point, output, timeout_s=wait_s)
+    click.echo(f"{res.path}: {res.revolutions} revolutions, test point {res.test_point}, rig file {res.name}, "
+               f"sha256 {res.sha256}")
+    if not res.settled:
+        click.echo("warning: the transient had not settled when recording started (flagged in the header)",
+                   err=True)

@@ -1,0 +1,230 @@
+"""The META rig emulator on UDP: sockets, pacing and logs around :class:`hhcctl.hil.rig.Rig`.
+
+One thread does everything, in this order, forever: drain and serve every pending
+datagram, then run the next plant revolution when it is due (at the rotor's own period
+divided by ``speed``) and send its summary to the subscribers. Serving datagrams first
+keeps the command round trip short even while the plant runs; a single thread means the
+rig state needs no locks.
+
+Every accepted and refused datagram is logged on the ``hhcctl.hil.server`` logger.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+from hhcctl.errors import InputError
+from hhcctl.hil.keys import load_key
+from hhcctl.hil.rig import Rig, RigLimits
+
+__all__ = ["DEFAULT_PORT", "RigServer", "ServerHandle", "make_rig", "start_in_thread"]
+
+DEFAULT_PORT = 47011
+log = logging.getLogger("hhcctl.hil.server")
+#: Datagrams served between two checks of the plant clock.
+_DRAIN_MAX = 256
+
+
+class RigServer:
+    """A UDP endpoint serving one :class:`Rig`.
+
+    Parameters
+    ----------
+    rig : Rig
+    bind : str, optional
+        Address to bind, loopback by default.
+    port : int, optional
+        UDP port; 0 picks a free one.
+    speed : float, optional
+        Plant speed relative to real time (1.0 = 17.5 rev/s for the Bo105 rotor).
+    """
+
+    def __init__(self, rig: Rig, bind: str = "127.0.0.1", port: int = DEFAULT_PORT, speed: float = 1.0):
+        if not speed > 0:
+            raise InputError(f"speed must be > 0, got {speed}")
+        self.rig = rig
+        self.speed = float(speed)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            self.sock.bind((bind, port))
+        except OSError as exc:
+            self.sock.close()
+            raise InputError(f"cannot bind {bind}:{port}: {exc.strerror or exc}") from None
+        self.sock.setblocking(False)
+        self._stop = threading.Event()
+        self.revolutions = 0
+        self.datagrams = 0
+        self._t0 = time.monotonic()
+        rig.info.update({"speed": self.speed, "address": "%s:%d" % self.address})
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound ``(host, port)``."""
+        return self.sock.getsockname()[:2]
+
+    def stop(self) -> None:
+        """Ask :meth:`serve` to return (from any thread)."""
+        self._stop.set()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _send(self, addr, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError as exc:  # a vanished subscriber must not stop the rig
+            log.warning("send to %s failed: %s", addr, exc)
+
+    def _drain(self) -> int:
+        n = 0
+        while n < _DRAIN_MAX:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable reported on Linux
+                continue
+            n += 1
+            self.datagrams += 1
+            h = self.rig.handle(data, addr)
+            if log.isEnabledFor(logging.INFO):
+                if h.accepted:
+                    log.info("accepted %s link=%d seq=%d from %s:%d", h.type, h.link_id, h.seq, *addr[:2])
+                else:
+                    log.info("refused %s (%s) type=%s link=%d seq=%d from %s:%d len=%d%s", h.reason,
+                             h.detail, h.type, h.link_id, h.seq, *addr[:2], len(data),
+                             "" if h.reply else " no reply")
+            if h.reply is not None:
+                self._send(addr, h.reply)
+        return n
+
+    def serve(self, duration_s: float | None = None) -> None:
+        """Serve until :meth:`stop` is called (or ``duration_s`` of wall time passes).
+
+        Parameters
+        ----------
+        duration_s : float, optional
+        """
+        start = time.monotonic()
+        self._t0 = start
+        next_due = start
+        end = None if duration_s is None else start + duration_s
+        revs0 = self.revolutions
+        while not self._stop.is_set():
+            self._drain()
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            if now >= next_due:
+                for addr, data in self.rig.step(1):
+                    self._send(addr, data)
+                self.revolutions += 1
+                next_due += self.rig._period_ns * 1e-9 / self.speed
+                if now - next_due > 0.5:
+                    next_due = now  # cannot keep the pace; do not try to catch up in a burst
+                if self.revolutions % 64 == 0:
+                    elapsed = max(time.monotonic() - start, 1e-9)
+                    plant_s = (self.revolutions - revs0) * self.rig._period_ns * 1e-9
+                    self.rig.info["speed_actual"] = round(plant_s / elapsed, 3)
+                continue
+            wait = min(next_due - now, 0.05)
+            if end is not None:
+                wait = min(wait, max(end - now, 0.0))
+            try:
+                select.select([self.sock], [], [], max(wait, 0.0))
+            except (OSError, ValueError):
+                if self._stop.is_set():
+                    break
+                raise
+
+
+def make_rig(scenario, key, *, limits=None, export_dir=None, seed=None, plant=None) -> Rig:
+    """Build a :class:`Rig` for a named plant scenario.
+
+    Parameters
+    ----------
+    scenario : str
+        Plant scenario name (:func:`hhcctl.hil.plant.load_scenario`); ignored if
+        ``plant`` is given.
+    key : bytes or path
+        The key itself or a key file.
+    limits : RigLimits or path, optional
+    export_dir : path, optional
+        Folder for recordings.
+    seed : int, optional
+        Plant noise seed.
+    plant : object, optional
+        A ready plant (tests).
+    """
+    if not isinstance(key, (bytes, bytearray)):
+        key = load_key(key)
+    if limits is not None and not isinstance(limits, RigLimits):
+        limits = RigLimits.from_toml(limits)
+    if plant is None:
+        from hhcctl.hil.plant import RotorPlant, load_scenario
+
+        plant = RotorPlant(load_scenario(scenario), seed=seed)
+    name = scenario if isinstance(scenario, str) else getattr(scenario, "name", "")
+    return Rig(plant, bytes(key), limits, export_dir=export_dir, scenario=name or "")
+
+
+@dataclass
+class ServerHandle:
+    """A rig emulator running in a background thread of this process.
+
+    Attributes
+    ----------
+    address : (str, int)
+        Where it listens.
+    server : RigServer
+    thread : threading.Thread
+    """
+
+    address: tuple
+    server: RigServer
+    thread: threading.Thread
+
+    @property
+    def rig(self) -> Rig:
+        """The rig (read it only after :meth:`stop`; while running, use the protocol)."""
+        return self.server.rig
+
+    @property
+    def rig_address(self) -> str:
+        """``HOST:PORT`` as the client commands take it."""
+        return "%s:%d" % self.address
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop serving and close the socket."""
+        self.server.stop()
+        self.thread.join(timeout)
+        self.server.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def start_in_thread(scenario, key, *, port: int = 0, speed: float = 1.0, bind: str = "127.0.0.1",
+                    limits=None, export_dir=None, seed=None, plant=None) -> ServerHandle:
+    """Start an emulated rig on loopback in a daemon thread (for ``loop``, ``demo``, tests).
+
+    Parameters are those of :func:`make_rig` and :class:`RigServer`; ``port=0`` picks a
+    free port. Returns a :class:`ServerHandle` with ``.address`` and ``.stop()``.
+    """
+    if export_dir is not None:
+        os.makedirs(export_dir, exist_ok=True)
+    rig = make_rig(scenario, key, limits=limits, export_dir=export_dir, seed=seed, plant=plant)
+    server = RigServer(rig, bind=bind, port=port, speed=speed)
+    thread = threading.Thread(target=server.serve, name="hhcctl-rig", daemon=True)
+    thread.start()
+    return ServerHandle(server.address, server, thread)
