@@ -1,0 +1,111 @@
+"""Controller and identification defaults, in one place.
+
+Every tunable number of the identification (:mod:`hhcctl.pipelines.identification`)
+and the controller (:mod:`hhcctl.pipelines.controller`) has its default here, keyed
+``'<module>.<param>'``. A TOML file overrides any of them::
+
+    [controller]
+    w_gamma = 1e-4
+    solver = "daqp"
+
+    [identification]
+    forgetting = 0.98
+
+:func:`load_defaults` returns a plain dict (a fresh copy; nothing is global state).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+
+from hhcctl.errors import InputError
+
+__all__ = ["DEFAULTS", "load_defaults", "get"]
+
+#: The documented defaults (docs/controller.md, docs/tmatrix.md).
+DEFAULTS: dict[str, object] = {
+    # -- identification -----------------------------------------------------------
+    "identification.method": "batch",          # "rls" | "batch"
+    "identification.forgetting": 1.0,          # RLS exponential window alpha, 0 < alpha <= 1
+    "identification.p0": 1.0e6,                # RLS initial covariance P0 = p0 * I (deg^-2)
+    "identification.rls_form": "textbook",     # "textbook" | "printed" (Eq. (2) as printed)
+    "identification.weighted": False,          # batch: weight by measured coefficient variance
+    "identification.columns": 8,               # fixed T width (the paper's 8x8); 0 = no padding
+    "identification.outlier_threshold": 4.0,   # standardised residual of a move-line outlier
+    "identification.drop_outliers": False,
+    "identification.rank_tol": 1.0e-6,         # smallest/largest singular value of the excitation
+    # -- controller ---------------------------------------------------------------
+    # Weights are relative: W_F = w_F * I (per row, 1/unit^2), and W_gamma, W_dgamma are
+    # w_gamma * s * I and w_dgamma * s * I with s = trace(T^T W_F T) / n, so the defaults
+    # keep their meaning whatever the size of T's entries.
+    "controller.w_F": 1.0,
+    "controller.w_gamma": 1.0e-4,
+    "controller.w_dgamma": 1.0e-4,
+    "controller.weights_relative": True,
+    "controller.constraint": "l1",             # "l1" | "circle" | "box"
+    "controller.form": "four",                 # l1 form: "four" (4 inequalities) | "xpm" (paper's x+/x-)
+    "controller.thrust": "hold",               # tracking: "hold" | "free"
+    "controller.thrust_compensation": False,
+    "controller.max_step": None,               # deg, |gamma_{k+1} - gamma_k| <= max_step
+    "controller.min_adjust": 0.0,              # L1 penalty on the change (N^2/deg scale, relative)
+    "controller.solver": "clarabel",
+    "controller.limit_tol": 1.0e-9,            # deg: limits must hold to this in verification
+    "controller.kkt_tol": 1.0e-6,              # relative KKT residual accepted by verification
+}
+
+
+def load_defaults(path: str | Path | None = None) -> dict[str, object]:
+    """Return the defaults, overridden by a TOML file if given.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        TOML file with ``[controller]`` and/or ``[identification]`` tables whose keys are
+        the parameter names of :data:`DEFAULTS`.
+
+    Returns
+    -------
+    dict
+        ``'module.param' -> value``.
+
+    Raises
+    ------
+    InputError
+        The file is not TOML, or names a key that does not exist, or a value of the wrong
+        type.
+    """
+    values = copy.deepcopy(DEFAULTS)
+    if path is None:
+        return values
+    try:
+        import tomllib  # Python >= 3.11
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not a TOML file: {exc}", path) from exc
+    for section, table in doc.items():
+        if not isinstance(table, dict):
+            raise InputError(f"top-level key {section!r} must be a table", path)
+        for key, value in table.items():
+            name = f"{section}.{key}"
+            if name not in values:
+                raise InputError(f"unknown setting {name!r}", path)
+            old = DEFAULTS[name]
+            if old is not None and not isinstance(value, type(old)) and not (
+                    isinstance(old, float) and isinstance(value, int)
+                    and not isinstance(value, bool)):
+                raise InputError(f"{name} must be {type(old).__name__}, got {value!r}", path)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise InputError(f"{name} must be finite", path)
+            values[name] = float(value) if isinstance(old, float) else value
+    return values
+
+
+def get(values: dict[str, object] | None, name: str):
+    """Look one setting up in ``values`` (or the built-in defaults)."""
+    return (DEFAULTS if values is None else values)[name]

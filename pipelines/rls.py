@@ -1,0 +1,140 @@
+"""Recursive least squares identification of T on increments (the source paper's Eq. (2)).
+
+The quasi-static model is ``F_{k+1} = F_k + T (gamma_{k+1} - gamma_k)`` (Eq. (1)); with
+``dF_k = F_k - F_{k-1}`` and ``dg_k = gamma_k - gamma_{k-1}`` every step updates
+
+    K_{k+1} = dg_k^T P_k / (alpha + dg_k^T P_k dg_k)
+    T_{k+1} = T_k + (dF_k - T_k dg_k) K_{k+1}
+    P_{k+1} = P_k (I - dg_k K_{k+1}) / alpha            (textbook, the default)
+    P_{k+1} = P_k (I / alpha - dg_k K_{k+1})            (Eq. (2) as printed)
+
+The textbook form is exponentially weighted least squares: after N steps
+``P_N^-1 = alpha^N P_0^-1 + sum_k alpha^(N-k) dg_k dg_k^T``. The printed form divides only
+the first term by alpha, so for alpha < 1 its P is not the inverse of any weighted
+information matrix (it grows in the excited directions as well); both agree at alpha = 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hhcctl.errors import InputError
+
+__all__ = ["RlsResult", "rls_identify", "rls_step"]
+
+_FORMS = ("textbook", "printed")
+
+
+@dataclass
+class RlsResult:
+    """T identified by recursive least squares.
+
+    Attributes
+    ----------
+    T : ndarray, shape (m, n)
+        Transfer matrix, load units per deg.
+    P : ndarray, shape (n, n)
+        Final covariance matrix (deg^-2).
+    residuals : ndarray, shape (N-1, m)
+        A-priori prediction errors ``dF_k - T_{k-1} dg_k`` of each increment.
+    forgetting : float
+    p0 : float
+    form : str
+    history : list of ndarray
+        T after each step (only when asked for).
+    """
+
+    T: np.ndarray
+    P: np.ndarray
+    residuals: np.ndarray
+    forgetting: float
+    p0: float
+    form: str
+    history: list = field(default_factory=list)
+
+
+def rls_step(T: np.ndarray, P: np.ndarray, dgamma: np.ndarray, dF: np.ndarray,
+             alpha: float = 1.0, form: str = "textbook") -> tuple[np.ndarray, np.ndarray]:
+    """One update of Eq. (2).
+
+    Parameters
+    ----------
+    T : ndarray, shape (m, n)
+    P : ndarray, shape (n, n)
+    dgamma : ndarray, shape (n,)
+        Control increment, deg.
+    dF : ndarray, shape (m,)
+        Load increment.
+    alpha : float
+        Forgetting factor, 0 < alpha <= 1.
+    form : {"textbook", "printed"}
+
+    Returns
+    -------
+    T, P : ndarray
+        The updated matrices (new arrays).
+    """
+    Pg = P @ dgamma
+    K = (dgamma @ P) / (alpha + dgamma @ Pg)          # row vector, shape (n,)
+    T = T + np.outer(dF - T @ dgamma, K)
+    if form == "textbook":
+        P = (P - np.outer(Pg, K)) / alpha
+    else:
+        P = P / alpha - np.outer(Pg, K)
+    # keep P symmetric against round-off drift over many steps
+    return T, 0.5 * (P + P.T)
+
+
+def rls_identify(gamma: np.ndarray, F: np.ndarray, *, forgetting: float = 1.0,
+                 p0: float = 1.0e6, form: str = "textbook", T0: np.ndarray | None = None,
+                 keep_history: bool = False) -> RlsResult:
+    """Identify T from an ordered sequence of (gamma, F) points.
+
+    Parameters
+    ----------
+    gamma : ndarray, shape (N, n)
+        Control vectors, deg, in recording-time order.
+    F : ndarray, shape (N, m)
+        Load coefficient vectors measured at those controls.
+    forgetting : float
+        alpha of Eq. (2), 0 < alpha <= 1.
+    p0 : float
+        Initial covariance ``P_0 = p0 * I`` (deg^-2); large means little prior trust in T0.
+    form : {"textbook", "printed"}
+        Covariance update; see the module docstring.
+    T0 : ndarray, shape (m, n), optional
+        Initial T (zeros by default).
+    keep_history : bool
+        Keep T after every step.
+
+    Returns
+    -------
+    RlsResult
+    """
+    gamma = np.asarray(gamma, dtype=float)
+    F = np.asarray(F, dtype=float)
+    if gamma.ndim != 2 or F.ndim != 2 or gamma.shape[0] != F.shape[0]:
+        raise InputError(f"gamma {gamma.shape} and F {F.shape} must be (N, n) and (N, m)")
+    if not 0.0 < forgetting <= 1.0:
+        raise InputError(f"forgetting factor must be in (0, 1], got {forgetting}")
+    if not p0 > 0.0:
+        raise InputError(f"P0 must be positive, got {p0}")
+    if form not in _FORMS:
+        raise InputError(f"RLS form must be one of {', '.join(_FORMS)}, got {form!r}")
+    n, m = gamma.shape[1], F.shape[1]
+    T = np.zeros((m, n)) if T0 is None else np.array(T0, dtype=float)
+    P = p0 * np.eye(n)
+    dG = np.diff(gamma, axis=0)
+    dF = np.diff(F, axis=0)
+    residuals = np.empty_like(dF)
+    history = []
+    # the recursion is inherently sequential over identification steps (tens, not samples)
+    for k in range(dG.shape[0]):
+        residuals[k] = dF[k] - T @ dG[k]
+        T, P = rls_step(T, P, dG[k], dF[k], forgetting, form)
+        if keep_history:
+            history.append(T.copy())
+    return RlsResult(T=T, P=P, residuals=residuals, forgetting=float(forgetting),
+                     p0=float(p0), form=form, history=history)

@@ -1,0 +1,281 @@
+"""The transfer matrix T as a result object and its JSON file (docs/tmatrix.md).
+
+A T file holds T with row labels (load coefficients, ``"Z1.1c"``) and column labels
+(controls, ``"dtheta_01"``, ``"theta_2c"``); columns that the mode does not use (the
+source paper's fixed 8x8 matrix with four empty columns in tracking mode) are kept as
+``null`` entries and ``populated: false``. Files are written atomically (temp file in the
+same folder, fsync, rename) so a reader never sees half a matrix.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hhcctl.errors import FormatError
+
+__all__ = ["TMatrix", "FORMAT", "VERSION", "write_json_atomic", "file_sha256",
+           "control_labels"]
+
+FORMAT = "hhcctl-tmatrix"
+VERSION = 1
+
+
+def control_labels(mode: str, n_blades: int = 4) -> list[str]:
+    """Control labels of a mode in the conventions' order.
+
+    Parameters
+    ----------
+    mode : {"tracking", "hhc"}
+    n_blades : int
+
+    Returns
+    -------
+    list of str
+        ``dtheta_01 .. dtheta_0Nb`` or ``theta_2c, theta_2s, .., theta_5s``.
+    """
+    if mode == "tracking":
+        return [f"dtheta_0{b}" for b in range(1, n_blades + 1)]
+    if mode == "hhc":
+        return [f"theta_{n}{cs}" for n in range(2, 6) for cs in "cs"]
+    raise ValueError(f"unknown mode {mode!r}")
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_json_atomic(path: str | Path, doc: dict) -> str:
+    """Write a JSON document atomically; return the hex SHA-256 of the bytes written.
+
+    The text goes to a temporary file in the target's folder, is fsync'ed, then renamed
+    over the target (and the folder fsync'ed where the platform allows).
+    """
+    path = Path(path)
+    data = (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode()
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    try:
+        dfd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:  # pragma: no cover - platforms without directory fsync
+        pass
+    return hashlib.sha256(data).hexdigest()
+
+
+def _matrix_to_json(a: np.ndarray | None):
+    if a is None:
+        return None
+    a = np.asarray(a, dtype=float)
+    return [[None if not math.isfinite(v) else float(v) for v in row] for row in a.tolist()] \
+        if a.ndim == 2 else [None if not math.isfinite(v) else float(v) for v in a.tolist()]
+
+
+def _matrix_from_json(x, path, name):
+    if x is None:
+        return None
+    try:
+        return np.array([[np.nan if v is None else float(v) for v in row] for row in x]
+                        if x and isinstance(x[0], list)
+                        else [np.nan if v is None else float(v) for v in x], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise FormatError(f"{name} is not a numeric array", str(path), "schema") from exc
+
+
+@dataclass
+class TMatrix:
+    """An identified transfer matrix with its provenance and quality figures.
+
+    Attributes
+    ----------
+    mode : str
+        ``"tracking"`` or ``"hhc"``.
+    rows : list of str
+        Load coefficient labels (conventions.md order), e.g. ``"Z1.1c"``.
+    columns : list of str
+        Control labels of every column, populated or not.
+    populated : list of bool
+        Which columns were identified.
+    T : ndarray, shape (m, ncols)
+        Load units per deg; NaN in unpopulated columns.
+    F0 : ndarray, shape (m,) or None
+        Loads at zero control (batch method), load units.
+    std_error : ndarray, shape (m, ncols) or None
+        Standard error of each entry.
+    P : ndarray, shape (n, n) or None
+        Covariance scale of the populated columns: ``cov(T[i, :]) = noise_var[i] * P``.
+    noise_var : ndarray, shape (m,) or None
+        Residual variance per row.
+    units : dict
+        ``{"rows": {label: unit}, "columns": "deg"}``.
+    signals : list of str
+    harmonics : list of int
+    hub : bool
+        Rows are hub loads (True) or transducer readings.
+    n_blades : int
+    operating_point : dict
+        From the recordings' headers (test point, theta0, thrust compensation, ...).
+    method : str
+    parameters : dict
+    inputs : list of dict
+        ``{path, sha256, start_utc, used, reason}`` for each recording given.
+    quality : dict
+        Singular values, condition, residual RMS, noise floor, leave-one-out RMS,
+        outliers (docs/tmatrix.md).
+    created_utc : str
+    path : str or None
+        The file it was read from.
+    sha256 : str or None
+        The hex SHA-256 of that file.
+    """
+
+    mode: str
+    rows: list
+    columns: list
+    populated: list
+    T: np.ndarray
+    F0: np.ndarray | None = None
+    std_error: np.ndarray | None = None
+    P: np.ndarray | None = None
+    noise_var: np.ndarray | None = None
+    units: dict = field(default_factory=dict)
+    signals: list = field(default_factory=list)
+    harmonics: list = field(default_factory=list)
+    hub: bool = False
+    n_blades: int = 4
+    operating_point: dict = field(default_factory=dict)
+    method: str = ""
+    parameters: dict = field(default_factory=dict)
+    inputs: list = field(default_factory=list)
+    quality: dict = field(default_factory=dict)
+    created_utc: str = ""
+    path: str | None = None
+    sha256: str | None = None
+
+    @property
+    def control_labels(self) -> list[str]:
+        """Labels of the populated columns, in order."""
+        return [c for c, p in zip(self.columns, self.populated) if p]
+
+    @property
+    def active(self) -> np.ndarray:
+        """T restricted to the populated columns, shape (m, n)."""
+        return self.T[:, np.asarray(self.populated, dtype=bool)]
+
+    def to_json(self) -> dict:
+        """The document written to a T file (docs/tmatrix.md)."""
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "mode": self.mode,
+            "rows": list(self.rows),
+            "columns": list(self.columns),
+            "populated": [bool(p) for p in self.populated],
+            "T": _matrix_to_json(self.T),
+            "F0": _matrix_to_json(self.F0),
+            "std_error": _matrix_to_json(self.std_error),
+            "covariance": {
+                "P": _matrix_to_json(self.P),
+                "noise_var": _matrix_to_json(self.noise_var),
+            },
+            "units": self.units,
+            "signals": list(self.signals),
+            "harmonics": [int(h) for h in self.harmonics],
+            "hub": bool(self.hub),
+            "n_blades": int(self.n_blades),
+            "operating_point": self.operating_point,
+            "method": self.method,
+            "parameters": self.parameters,
+            "inputs": self.inputs,
+            "quality": self.quality,
+            "created_utc": self.created_utc,
+        }
+
+    def write(self, path: str | Path) -> str:
+        """Write the T file atomically; return its SHA-256 (also kept in ``.sha256``)."""
+        digest = write_json_atomic(path, self.to_json())
+        self.path, self.sha256 = str(path), digest
+        return digest
+
+    @classmethod
+    def from_json(cls, doc: dict, path: str | None = None) -> "TMatrix":
+        """Build from a parsed T document, checking its schema."""
+        if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+            raise FormatError(f"not a T-matrix file (format must be {FORMAT!r})", path, "format")
+        if doc.get("version") != VERSION:
+            raise FormatError(f"unsupported T-matrix version {doc.get('version')!r}", path,
+                              "version")
+        try:
+            rows, columns, populated = doc["rows"], doc["columns"], doc["populated"]
+            mode = doc["mode"]
+            T = _matrix_from_json(doc["T"], path, "T")
+        except KeyError as exc:
+            raise FormatError(f"missing key {exc.args[0]!r}", path, "schema") from exc
+        if mode not in ("tracking", "hhc"):
+            raise FormatError(f"mode must be 'tracking' or 'hhc', got {mode!r}", path, "schema")
+        if T is None or T.ndim != 2 or T.shape != (len(rows), len(columns)) \
+                or len(populated) != len(columns):
+            raise FormatError("T must be rows x columns with one populated flag per column",
+                              path, "schema")
+        pop = np.asarray(populated, dtype=bool)
+        if not pop.any() or not np.all(np.isfinite(T[:, pop])):
+            raise FormatError("populated columns of T must be finite numbers", path, "schema")
+        cov = doc.get("covariance") or {}
+        return cls(mode=mode, rows=list(rows), columns=list(columns),
+                   populated=[bool(p) for p in populated], T=T,
+                   F0=_matrix_from_json(doc.get("F0"), path, "F0"),
+                   std_error=_matrix_from_json(doc.get("std_error"), path, "std_error"),
+                   P=_matrix_from_json(cov.get("P"), path, "P"),
+                   noise_var=_matrix_from_json(cov.get("noise_var"), path, "noise_var"),
+                   units=doc.get("units", {}), signals=list(doc.get("signals", [])),
+                   harmonics=list(doc.get("harmonics", [])), hub=bool(doc.get("hub", False)),
+                   n_blades=int(doc.get("n_blades", 4)),
+                   operating_point=doc.get("operating_point", {}),
+                   method=doc.get("method", ""), parameters=doc.get("parameters", {}),
+                   inputs=doc.get("inputs", []), quality=doc.get("quality", {}),
+                   created_utc=doc.get("created_utc", ""), path=path)
+
+    @classmethod
+    def read(cls, path: str | Path) -> "TMatrix":
+        """Read and check a T file.
+
+        Raises
+        ------
+        FormatError
+            Not JSON, or not a T document of this version.
+        """
+        data = Path(path).read_bytes()
+        try:
+            doc = json.loads(data)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise FormatError(f"not JSON: {exc}", str(path), "json") from exc
+        tm = cls.from_json(doc, str(path))
+        tm.sha256 = hashlib.sha256(data).hexdigest()
+        return tm
