@@ -1,0 +1,338 @@
+"""Protocol Buffers wire format, just enough to write and read the MCAP archive's messages.
+
+The archive's revolution messages and their ``FileDescriptorSet`` schema are encoded here
+by hand so that hhcctl needs no protobuf runtime; the tests decode the bytes with the real
+``google.protobuf`` package to prove they are what any protobuf reader (Foxglove) expects.
+
+Wire format (protobuf encoding guide): a message is a sequence of fields, each a key
+varint ``(field_number << 3) | wire_type`` followed by the value: wire type 0 a varint,
+1 eight little-endian bytes, 2 a varint length and that many bytes (strings, bytes,
+sub-messages, packed repeated scalars), 5 four little-endian bytes. Signed ``sint32``
+values are zigzag-encoded before the varint. Packed arrays are encoded and decoded in one
+vectorised numpy pass; only the loop over varint byte positions (at most 10) is Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+__all__ = [
+    "WIRE_VARINT",
+    "WIRE_I64",
+    "WIRE_LEN",
+    "WIRE_I32",
+    "WireError",
+    "varint",
+    "key",
+    "field_varint",
+    "field_bytes",
+    "field_string",
+    "field_packed_float32",
+    "field_packed_varints",
+    "encode_varints",
+    "decode_varints",
+    "zigzag32",
+    "unzigzag32",
+    "iter_fields",
+    "FieldSpec",
+    "MessageSpec",
+    "file_descriptor_set",
+]
+
+WIRE_VARINT = 0
+WIRE_I64 = 1
+WIRE_LEN = 2
+WIRE_I32 = 5
+
+#: descriptor.proto FieldDescriptorProto.Type values used by this module.
+TYPE_DOUBLE = 1
+TYPE_FLOAT = 2
+TYPE_INT64 = 3
+TYPE_UINT64 = 4
+TYPE_INT32 = 5
+TYPE_BOOL = 8
+TYPE_STRING = 9
+TYPE_MESSAGE = 11
+TYPE_BYTES = 12
+TYPE_UINT32 = 13
+TYPE_SINT32 = 17
+TYPE_SINT64 = 18
+_TYPES = {"double": TYPE_DOUBLE, "float": TYPE_FLOAT, "int64": TYPE_INT64,
+          "uint64": TYPE_UINT64, "int32": TYPE_INT32, "bool": TYPE_BOOL,
+          "string": TYPE_STRING, "bytes": TYPE_BYTES, "uint32": TYPE_UINT32,
+          "sint32": TYPE_SINT32, "sint64": TYPE_SINT64}
+LABEL_OPTIONAL = 1
+LABEL_REPEATED = 3
+
+_MAX_VARINT_BYTES = 10
+
+
+class WireError(ValueError):
+    """Bytes that are not a valid protobuf encoding."""
+
+
+# ------------------------------------------------------------------------------------
+# encoding
+# ------------------------------------------------------------------------------------
+def varint(value: int) -> bytes:
+    """One unsigned varint (value >= 0, < 2**64)."""
+    if value < 0:
+        raise ValueError("varint of a negative value; zigzag-encode it first")
+    out = bytearray()
+    while value >= 0x80:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+def key(number: int, wire_type: int) -> bytes:
+    """The key of field ``number`` with ``wire_type``."""
+    return varint((number << 3) | wire_type)
+
+
+def field_varint(number: int, value: int) -> bytes:
+    """A varint field (uint32, uint64, int32 >= 0, bool, enum)."""
+    return key(number, WIRE_VARINT) + varint(int(value))
+
+
+def field_bytes(number: int, payload: bytes) -> bytes:
+    """A length-delimited field: bytes, a sub-message or a packed array."""
+    return key(number, WIRE_LEN) + varint(len(payload)) + payload
+
+
+def field_string(number: int, text: str) -> bytes:
+    """A string field (UTF-8)."""
+    return field_bytes(number, text.encode("utf-8"))
+
+
+def field_packed_float32(number: int, values: np.ndarray) -> bytes:
+    """A packed ``repeated float`` field; empty arrays are omitted as protobuf does."""
+    raw = np.ascontiguousarray(values, dtype="<f4").tobytes()
+    return field_bytes(number, raw) if raw else b""
+
+
+def field_packed_varints(number: int, encoded: bytes) -> bytes:
+    """A packed varint field from bytes already made by :func:`encode_varints`."""
+    return field_bytes(number, encoded) if encoded else b""
+
+
+def zigzag32(values: np.ndarray) -> np.ndarray:
+    """Zigzag encoding of ``sint32`` values: 0, -1, 1, -2 -> 0, 1, 2, 3 (as uint64)."""
+    v = np.asarray(values, dtype=np.int64)
+    return ((v << 1) ^ (v >> 63)).astype(np.uint64)
+
+
+def unzigzag32(values: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`zigzag32`, as int64."""
+    z = np.asarray(values, dtype=np.uint64)
+    return (z >> np.uint64(1)).astype(np.int64) ^ -(z & np.uint64(1)).astype(np.int64)
+
+
+def encode_varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Varint-encode an array of unsigned integers in one vectorised pass.
+
+    Parameters
+    ----------
+    values : ndarray of uint64
+        The values, any shape (flattened in C order).
+
+    Returns
+    -------
+    data : ndarray of uint8
+        The concatenated varints.
+    nbytes : ndarray of int64
+        Bytes of each value's varint, same length as ``values.ravel()``.
+    """
+    v = np.asarray(values, dtype=np.uint64).ravel()
+    n = np.ones(v.shape, dtype=np.int64)
+    for k in range(1, _MAX_VARINT_BYTES):
+        n += v >= np.uint64(1 << (7 * k))
+    out = np.empty(int(n.sum()), dtype=np.uint8)
+    starts = np.cumsum(n) - n
+    for k in range(int(n.max()) if n.size else 0):
+        sel = n > k
+        byte = (v[sel] >> np.uint64(7 * k)) & np.uint64(0x7F)
+        more = (n[sel] > k + 1).astype(np.uint64) << np.uint64(7)
+        out[starts[sel] + k] = (byte | more).astype(np.uint8)
+    return out, n
+
+
+def decode_varints(data) -> np.ndarray:
+    """Decode concatenated varints (a packed array's payload) in one vectorised pass.
+
+    Parameters
+    ----------
+    data : bytes-like or ndarray of uint8
+
+    Returns
+    -------
+    ndarray of uint64
+
+    Raises
+    ------
+    WireError
+        The data ends inside a varint or a varint is longer than 10 bytes.
+    """
+    b = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data
+    if b.size == 0:
+        return np.zeros(0, np.uint64)
+    if b[-1] & 0x80:
+        raise WireError("packed varints end inside a varint")
+    ends = np.flatnonzero(b < 0x80)
+    starts = np.empty_like(ends)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    lengths = ends - starts + 1
+    if lengths.max() > _MAX_VARINT_BYTES:
+        raise WireError("varint longer than 10 bytes")
+    vals = np.zeros(ends.size, dtype=np.uint64)
+    for k in range(int(lengths.max())):
+        sel = lengths > k
+        vals[sel] |= (b[starts[sel] + k] & 0x7F).astype(np.uint64) << np.uint64(7 * k)
+    return vals
+
+
+# ------------------------------------------------------------------------------------
+# decoding
+# ------------------------------------------------------------------------------------
+def _read_varint(buf, pos: int, end: int) -> tuple[int, int]:
+    value = 0
+    shift = 0
+    while True:
+        if pos >= end:
+            raise WireError("message ends inside a varint")
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return value, pos
+        shift += 7
+        if shift >= 70:
+            raise WireError("varint longer than 10 bytes")
+
+
+def iter_fields(buf) -> Iterator[tuple[int, int, object]]:
+    """Walk the fields of one encoded message.
+
+    Parameters
+    ----------
+    buf : bytes or memoryview
+
+    Yields
+    ------
+    number : int
+        Field number.
+    wire_type : int
+    value : int or memoryview
+        The varint's value for wire type 0, else the field's bytes (a memoryview into
+        ``buf``: the payload of a length-delimited field, 8 or 4 raw bytes for fixed ones).
+
+    Raises
+    ------
+    WireError
+        Malformed encoding (truncated field, unknown wire type, field number 0).
+    """
+    mv = memoryview(buf)
+    pos, end = 0, len(mv)
+    while pos < end:
+        k, pos = _read_varint(mv, pos, end)
+        number, wt = k >> 3, k & 7
+        if number == 0:
+            raise WireError("field number 0")
+        if wt == WIRE_VARINT:
+            value, pos = _read_varint(mv, pos, end)
+            yield number, wt, value
+        elif wt == WIRE_LEN:
+            n, pos = _read_varint(mv, pos, end)
+            if pos + n > end:
+                raise WireError(f"field {number} runs past the end of the message")
+            yield number, wt, mv[pos:pos + n]
+            pos += n
+        elif wt in (WIRE_I64, WIRE_I32):
+            n = 8 if wt == WIRE_I64 else 4
+            if pos + n > end:
+                raise WireError(f"field {number} runs past the end of the message")
+            yield number, wt, mv[pos:pos + n]
+            pos += n
+        else:
+            raise WireError(f"unsupported wire type {wt} in field {number}")
+
+
+# ------------------------------------------------------------------------------------
+# schema: FileDescriptorSet (google/protobuf/descriptor.proto) by hand
+# ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FieldSpec:
+    """One field of a message type.
+
+    Attributes
+    ----------
+    name : str
+    number : int
+    type : str
+        A scalar type name (``"uint32"``, ``"float"``, ``"sint32"``, ...) or the fully
+        qualified name of a message type with a leading dot (``".hhcctl.ChannelSamples"``).
+    repeated : bool
+        Repeated scalars are packed (proto3's default).
+    """
+
+    name: str
+    number: int
+    type: str
+    repeated: bool = False
+
+    def encode(self) -> bytes:
+        """This field as a ``FieldDescriptorProto``."""
+        out = field_string(1, self.name) + field_varint(3, self.number)
+        out += field_varint(4, LABEL_REPEATED if self.repeated else LABEL_OPTIONAL)
+        if self.type.startswith("."):
+            out += field_varint(5, TYPE_MESSAGE) + field_string(6, self.type)
+        else:
+            out += field_varint(5, _TYPES[self.type])
+        out += field_string(10, _json_name(self.name))
+        return out
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """A message type: a name and its fields."""
+
+    name: str
+    fields: tuple = field(default_factory=tuple)
+
+    def encode(self) -> bytes:
+        """This message type as a ``DescriptorProto``."""
+        return field_string(1, self.name) + b"".join(field_bytes(2, f.encode())
+                                                     for f in self.fields)
+
+
+def _json_name(name: str) -> str:
+    head, *rest = name.split("_")
+    return head + "".join(p[:1].upper() + p[1:] for p in rest)
+
+
+def file_descriptor_set(file_name: str, package: str, messages) -> bytes:
+    """A serialized ``FileDescriptorSet`` holding one proto3 file.
+
+    Parameters
+    ----------
+    file_name : str
+        The ``.proto`` file's name (``"hhcctl/revolution.proto"``).
+    package : str
+        The proto package (``"hhcctl"``).
+    messages : sequence of MessageSpec
+        The message types, in any order (references are by full name).
+
+    Returns
+    -------
+    bytes
+        What MCAP's ``protobuf`` schema encoding expects as schema data.
+    """
+    fdp = field_string(1, file_name) + field_string(2, package)
+    fdp += b"".join(field_bytes(4, m.encode()) for m in messages)
+    fdp += field_string(12, "proto3")
+    return field_bytes(1, fdp)
