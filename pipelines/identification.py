@@ -1,0 +1,369 @@
+"""Offline identification of the transfer matrix T from recordings (docs/tmatrix.md).
+
+Each recording is one identification point: gamma from its header ``controls``
+(tracking: ``offsets_deg``; HHC: ``hhc_deg`` 2..5 as ``2c, 2s, 3c, 3s, 4c, 4s, 5c, 5s``),
+F from the steady-state harmonic analysis of the chosen signals and harmonics. Recordings
+that are not steady are left out and named; the rest are ordered by recording time
+(``start_utc``, then the first revolution's ``t_pulse``) and identified by recursive least
+squares on increments (Eq. (2)) or batch least squares with an intercept.
+
+Before anything is fitted, the excitation is checked: the centred control matrix must
+have full column rank (relative singular value above ``rank_tol``), else the request is
+refused with the columns that cannot be identified and why.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass
+
+import numpy as np
+
+from hhcctl.errors import InputError, RefusedError
+from hhcctl.pipelines import defaults as _defaults
+from hhcctl.pipelines.tmatrix import TMatrix, control_labels, file_sha256
+
+__all__ = ["identify", "identify_points", "gamma_from_controls", "row_labels",
+           "check_excitation", "IdentificationPoint"]
+
+
+def row_labels(signals, harmonics) -> list[str]:
+    """Load coefficient labels: per signal, per harmonic, cosine then sine (n = 0: mean)."""
+    out = []
+    for sig in signals:
+        for n in harmonics:
+            out += [f"{sig}.0"] if n == 0 else [f"{sig}.{n}c", f"{sig}.{n}s"]
+    return out
+
+
+def gamma_from_controls(controls: dict, mode: str, path: str | None = None,
+                        n_blades: int | None = None) -> np.ndarray:
+    """The control vector gamma (deg, conventions order) from a header ``controls`` dict.
+
+    Raises
+    ------
+    InputError
+        The entry the mode needs is missing or malformed.
+    """
+    if not isinstance(controls, dict):
+        raise InputError("header has no controls", path)
+    try:
+        if mode == "tracking":
+            g = np.asarray(controls["offsets_deg"], dtype=float)
+            if g.ndim != 1 or (n_blades is not None and g.size != n_blades):
+                raise ValueError
+        else:
+            hhc = controls["hhc_deg"]
+            g = np.asarray([hhc.get(str(n), [0.0, 0.0]) for n in range(2, 6)],
+                           dtype=float).reshape(8)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        key = "offsets_deg" if mode == "tracking" else "hhc_deg"
+        raise InputError(f"controls.{key} is missing or malformed", path) from None
+    if not np.all(np.isfinite(g)):
+        raise InputError("controls hold non-finite values", path)
+    return g
+
+
+@dataclass
+class IdentificationPoint:
+    """One recording's (gamma, F) pair."""
+
+    file: str
+    sha256: str
+    start_utc: str
+    t_pulse_ns: int
+    gamma: np.ndarray
+    F: np.ndarray
+    variance: np.ndarray
+    steady: bool
+    reason: str
+    controls: dict
+    test_point: str | None
+    units: dict
+    rotor_hz: float
+
+
+def _load_points(files, mode, signals, harmonics, hub, rows):
+    from hhcctl.pipelines.analysis import analyze
+
+    points = []
+    for f in files:
+        res = analyze(f, harmonics=tuple(harmonics), signals=list(signals), hub=hub)
+        n_b = None
+        gamma = gamma_from_controls(res.controls, mode, str(f), n_b)
+        reason = "" if res.steady else "not steady: " + "; ".join(res.unsteady())
+        points.append(IdentificationPoint(
+            file=str(f), sha256=file_sha256(f), start_utc=str(res.start_utc),
+            t_pulse_ns=int(res.first_t_pulse_ns), gamma=gamma, F=res.vector(rows),
+            variance=res.variance(rows), steady=bool(res.steady), reason=reason,
+            controls=res.controls, test_point=res.test_point, units=res.units,
+            rotor_hz=float(res.rotor_hz)))
+    # recording time: ISO 8601 UTC strings sort chronologically when normalised
+    points.sort(key=lambda p: (_utc_key(p.start_utc), p.t_pulse_ns))
+    return points
+
+
+def _utc_key(s: str):
+    try:
+        return _dt.datetime.fromisoformat(s.replace("Z", "+00:00")).timestamp()
+    except ValueError:
+        return float("inf")
+
+
+def check_excitation(gamma: np.ndarray, labels: list[str], rank_tol: float = 1e-6) -> dict:
+    """Check that the points identify every column; return the excitation figures.
+
+    Parameters
+    ----------
+    gamma : ndarray, shape (N, n)
+    labels : list of str
+    rank_tol : float
+        Smallest accepted ratio of the smallest to the largest singular value.
+
+    Returns
+    -------
+    dict
+        ``singular_values`` (deg), ``condition``.
+
+    Raises
+    ------
+    RefusedError
+        Naming the columns that cannot be identified and why.
+    """
+    N, n = gamma.shape
+    if N < n + 1:
+        raise RefusedError(f"insufficient excitation: {N} points cannot identify the {n} "
+                           f"columns {', '.join(labels)} plus the intercept (need at least "
+                           f"{n + 1})")
+    Gc = gamma - gamma.mean(axis=0)
+    _, s, Vt = np.linalg.svd(Gc, full_matrices=True)
+    smax = s[0] if s.size else 0.0
+    weak = [k for k in range(n) if k >= s.size or s[k] <= rank_tol * max(smax, 1e-300)]
+    if weak:
+        null = Vt[weak]                                        # unexcited directions
+        involved = [labels[j] for j in range(n) if np.abs(null[:, j]).max() > 1e-3]
+        still = [labels[j] for j in range(n) if np.ptp(gamma[:, j]) == 0.0]
+        why = []
+        if still:
+            why.append(f"{', '.join(still)} never moved")
+        for v in null[:2]:
+            v = v / np.abs(v).max()
+            terms = " ".join(f"{c:+.2f}*{lab}" for c, lab in zip(v, labels) if abs(c) > 1e-3)
+            why.append(f"no point moves along {terms}")
+        if len(null) > 2:
+            why.append(f"({len(null)} unexcited directions in all)")
+        if np.allclose(gamma.sum(axis=1), gamma.sum(axis=1)[0]) and n > 1:
+            why.append("the offsets always sum to the same value (zero-sum points never "
+                       "excite the collective direction)")
+        raise RefusedError(f"insufficient excitation: columns {', '.join(involved)} are not "
+                           f"identifiable from {N} points: " + "; ".join(why))
+    cond = float(s[0] / s[n - 1])
+    return {"singular_values": [float(v) for v in s[:n]], "condition": cond}
+
+
+def _deleted_residual_scores(batch, F, noise_floor):
+    """The move-line check: externally studentised residual of each point, max over rows.
+
+    Point j's residual is measured against the spread of the fit without it
+    (``s_(j)^2 = ((N-p) s^2 - e_j^2 / (1-h_j)) / (N-p-1)``), so an outlier cannot hide
+    by inflating the spread it is judged against. The spread is floored at the measured
+    noise floor and at 1e-3 of the row's variation (quantisation of noise-free data).
+    """
+    N = F.shape[0]
+    dof = batch.dof
+    if dof < 2:
+        return np.zeros(N)
+    e = batch.residuals
+    one_h = np.clip(1.0 - batch.leverage, 1e-12, None)[:, None]
+    s2 = np.sum(e ** 2, axis=0) / dof
+    s2_del = (dof * s2[None, :] - e ** 2 / one_h) / (dof - 1)
+    floor = np.maximum(noise_floor, 1e-3 * np.std(F, axis=0))
+    floor = np.maximum(floor, 1e-12)
+    t = np.abs(e) / np.sqrt(np.maximum(s2_del, floor[None, :] ** 2) * one_h)
+    return np.max(t, axis=1)
+
+
+def identify_points(gamma, F, variance, labels, rows, *, method="batch", forgetting=1.0,
+                    p0=1e6, rls_form="textbook", weighted=False, outlier_threshold=4.0,
+                    drop_outliers=False, rank_tol=1e-6):
+    """Identify T from ordered (gamma, F) pairs; return ``(T, F0, se, P, noise_var, quality,
+    kept)``. See :func:`identify` for the parameters."""
+    from hhcctl.pipelines.batch_ls import batch_identify
+    from hhcctl.pipelines.rls import rls_identify
+
+    if method not in ("rls", "batch"):
+        raise InputError(f"method must be 'rls' or 'batch', got {method!r}")
+    kept = np.arange(gamma.shape[0])
+    dropped: list[int] = []
+    for attempt in range(2):
+        g, f, v = gamma[kept], F[kept], variance[kept]
+        exc = check_excitation(g, labels, rank_tol)
+        batch = batch_identify(g, f, v, weighted=weighted)
+        noise_floor = np.sqrt(np.mean(v, axis=0))
+        score = _deleted_residual_scores(batch, f, noise_floor)
+        outliers = [int(kept[j]) for j in np.flatnonzero(score > outlier_threshold)]
+        if drop_outliers and outliers and attempt == 0:
+            dropped = outliers
+            kept = np.array([j for j in kept if j not in outliers])
+            continue
+        break
+    if method == "batch":
+        T, F0, se = batch.T, batch.F0, batch.std_error
+        P = batch.cov_unscaled[0][1:, 1:] if not weighted else None
+        noise_var = batch.sigma2
+        resid = batch.residuals
+    else:
+        r = rls_identify(g, f, forgetting=forgetting, p0=p0, form=rls_form)
+        T, P = r.T, r.P
+        F0 = np.mean(f - g @ T.T, axis=0)
+        resid = f - F0 - g @ T.T
+        dof = max(g.shape[0] - g.shape[1] - 1, 1)
+        noise_var = np.sum(resid ** 2, axis=0) / dof
+        se = np.sqrt(np.maximum(np.outer(noise_var, np.diag(P)), 0.0))
+    quality = {
+        **exc,
+        "points_used": int(len(kept)),
+        "residual_rms": {lab: float(x) for lab, x in zip(rows, np.sqrt(np.mean(resid ** 2, 0)))},
+        "noise_floor": {lab: float(x) for lab, x in zip(rows, noise_floor)},
+        "loo_rms": {lab: float(x) for lab, x in
+                    zip(rows, np.sqrt(np.nanmean(batch.loo_residuals ** 2, axis=0)))},
+        "outlier_threshold": float(outlier_threshold),
+        "outlier_scores": [float(x) for x in score],
+        "outliers": outliers if not dropped else dropped,
+        "outliers_dropped": bool(dropped),
+    }
+    return T, F0, se, P, noise_var, quality, kept
+
+
+def identify(files, mode: str, signals=None, harmonics=(1,), hub: bool = False, *,
+             method: str | None = None, forgetting: float | None = None,
+             p0: float | None = None, rls_form: str | None = None,
+             weighted: bool | None = None, columns: int | None = None,
+             outlier_threshold: float | None = None, drop_outliers: bool | None = None,
+             rank_tol: float | None = None, defaults: dict | None = None) -> TMatrix:
+    """Identify T from recordings.
+
+    Parameters
+    ----------
+    files : sequence of path
+        Recordings (``.tdx`` or ``.mcap``), one identification point each.
+    mode : {"tracking", "hhc"}
+    signals : list of str, optional
+        Default ``Z1..Z4`` (tracking) or ``Fx, Fy, Fz, Mx`` (HHC, hub loads).
+    harmonics : sequence of int
+        Orders n of the rows (default 1; the paper's HHC uses 4).
+    hub : bool
+        Hub loads from the balance calibration (implied for Fx..My signals in HHC mode).
+    method : {"rls", "batch"}
+    forgetting, p0, rls_form
+        RLS settings (alpha, P0 = p0 * I, "textbook" | "printed").
+    weighted : bool
+        Batch: weight by the measured coefficient variance.
+    columns : int
+        Fixed T width; unpopulated columns are padded (the paper's 8x8). 0: no padding.
+    outlier_threshold : float
+        Externally studentised residual (the fit without the point) that flags an outlier.
+    drop_outliers : bool
+        Refit without the flagged points.
+    rank_tol : float
+        Excitation rank tolerance.
+    defaults : dict, optional
+        From :func:`hhcctl.pipelines.defaults.load_defaults`.
+
+    Returns
+    -------
+    TMatrix
+
+    Raises
+    ------
+    InputError
+        Bad files or arguments.
+    RefusedError
+        Too few steady recordings, insufficient excitation, mixed thrust compensation.
+    """
+    get = lambda k, v: _defaults.get(defaults, f"identification.{k}") if v is None else v  # noqa
+    method, forgetting, p0 = get("method", method), get("forgetting", forgetting), get("p0", p0)
+    rls_form, weighted = get("rls_form", rls_form), get("weighted", weighted)
+    columns, rank_tol = get("columns", columns), get("rank_tol", rank_tol)
+    outlier_threshold = get("outlier_threshold", outlier_threshold)
+    drop_outliers = get("drop_outliers", drop_outliers)
+    if mode not in ("tracking", "hhc"):
+        raise InputError(f"mode must be 'tracking' or 'hhc', got {mode!r}")
+    if not files:
+        raise InputError("no recordings given")
+    harmonics = [int(h) for h in harmonics]
+    if not harmonics or any(h < 0 for h in harmonics):
+        raise InputError(f"bad harmonics {harmonics}")
+    if signals is None:
+        signals = ["Z1", "Z2", "Z3", "Z4"] if mode == "tracking" else ["Fx", "Fy", "Fz", "Mx"]
+        hub = hub or mode == "hhc"
+    signals = list(signals)
+    rows = row_labels(signals, harmonics)
+    points = _load_points(files, mode, signals, harmonics, hub, rows)
+    sizes = {p.gamma.size for p in points}
+    if len(sizes) != 1:
+        raise InputError("recordings disagree on the number of controls (blades): "
+                         + ", ".join(f"{p.file}: {p.gamma.size}" for p in points))
+    n = sizes.pop()
+    labels = control_labels(mode, n) if mode == "tracking" else control_labels(mode)
+    if columns and columns < n:
+        raise InputError(f"--columns {columns} is narrower than the {n} controls")
+    used = [p for p in points if p.steady]
+    comps = {bool(p.controls.get("thrust_compensation", False)) for p in used}
+    if len(comps) > 1:
+        raise RefusedError("recordings mix thrust compensation on and off; the transfer "
+                           "matrix differs between the two, identify each set on its own")
+    if not used:
+        raise RefusedError("no steady recording: " + "; ".join(f"{p.file}: {p.reason}"
+                                                              for p in points))
+    gamma = np.array([p.gamma for p in used])
+    F = np.array([p.F for p in used])
+    var = np.array([p.variance for p in used])
+    T, F0, se, P, noise_var, quality, kept = identify_points(
+        gamma, F, var, labels, rows, method=method, forgetting=forgetting, p0=p0,
+        rls_form=rls_form, weighted=weighted, outlier_threshold=outlier_threshold,
+        drop_outliers=drop_outliers, rank_tol=rank_tol)
+    quality["outliers"] = [used[j].file for j in quality["outliers"]]
+    quality["outlier_scores"] = {used[j].file: s for j, s in
+                                 zip(kept, quality["outlier_scores"])}
+    quality["excluded"] = [{"path": p.file, "reason": p.reason} for p in points
+                           if not p.steady]
+    ncols = max(columns or 0, n)
+    pad = ncols - n
+    all_cols = labels + [f"unused_{k}" for k in range(n + 1, ncols + 1)]
+    Tfull = np.hstack([T, np.full((len(rows), pad), np.nan)])
+    sefull = np.hstack([se, np.full((len(rows), pad), np.nan)])
+    kept_files = {used[j].file for j in kept}
+    unit_of = lambda lab: used[0].units.get(lab.split(".")[0], "")  # noqa: E731
+    first = used[0]
+    op = {
+        "test_points": sorted({p.test_point for p in used if p.test_point}),
+        "theta0_deg": first.controls.get("theta0_deg"),
+        "theta1c_deg": first.controls.get("theta1c_deg"),
+        "theta1s_deg": first.controls.get("theta1s_deg"),
+        "thrust_compensation": bool(first.controls.get("thrust_compensation", False)),
+        "rotor_hz": float(np.nanmean([p.rotor_hz for p in used])),
+        "first_start_utc": used[0].start_utc,
+        "last_start_utc": used[-1].start_utc,
+    }
+    params = {"harmonics": harmonics, "signals": signals, "hub": bool(hub),
+              "rank_tol": rank_tol, "outlier_threshold": outlier_threshold,
+              "drop_outliers": bool(drop_outliers)}
+    if method == "rls":
+        params.update(forgetting=forgetting, p0=p0, form=rls_form, order="start_utc, t_pulse")
+    else:
+        params.update(weighted=bool(weighted), intercept=True)
+    return TMatrix(
+        mode=mode, rows=rows, columns=all_cols, populated=[True] * n + [False] * pad,
+        T=Tfull, F0=F0, std_error=sefull, P=P, noise_var=noise_var,
+        units={"rows": {r: unit_of(r) for r in rows}, "columns": "deg",
+               "T": {r: f"{unit_of(r)}/deg" for r in rows}},
+        signals=signals, harmonics=harmonics, hub=bool(hub), n_blades=n if mode == "tracking"
+        else 4, operating_point=op, method=method, parameters=params,
+        inputs=[{"path": p.file, "sha256": p.sha256, "start_utc": p.start_utc,
+                 "steady": p.steady, "used": p.file in kept_files,
+                 "gamma_deg": [float(x) for x in p.gamma],
+                 **({"reason": p.reason} if p.reason else {})} for p in points],
+        quality=quality,
+        created_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+        .replace("+00:00", "Z"))
