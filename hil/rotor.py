@@ -1,0 +1,425 @@
+"""Blade element rotor with rigid flapping blades: periodic hub loads by harmonic balance.
+
+Each blade is rigid, flaps about an equivalent hinge at ``e`` with a root spring
+``K_beta`` (the hingeless-rotor model of Johnson, *Helicopter Theory*, sec. 9.2; Bramwell,
+*Helicopter Dynamics*, ch. 5), and carries quasi-steady linear aerodynamics (blade
+element theory, Johnson ch. 5 / Leishman, *Principles of Helicopter Aerodynamics*, ch. 3).
+The periodic flap response is found by collocation on ``n_psi`` azimuth points with
+Fourier differentiation matrices -- harmonic balance with every harmonic the grid holds,
+which keeps the periodic coefficients of forward flight exact. Inflow is uniform from
+momentum theory in hover and the Drees linear distribution in forward flight.
+
+The blade root shears and moments are resolved into the hub frame of conventions.md and
+summed over blades on the fixed azimuth grid; their FFT gives the fixed-frame hub load
+harmonics. Everything below accepts complex pitch input (complex-step derivatives of
+:mod:`hhcctl.hil.linearization`); only the inflow iteration is real.
+
+Every parameter, its value and its source are in ``docs/plant.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hhcctl.errors import InputError, SolverError
+from hhcctl.hil.controls import HHC_ORDERS
+
+__all__ = ["RotorParameters", "FlightCondition", "Dissimilarity", "RotorModel",
+           "LOADS", "RHO_DEFAULT", "harmonics_of", "harmonic_analysis_matrix",
+           "harmonic_synthesis_matrix"]
+
+#: Hub load order of conventions.md.
+LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
+RHO_DEFAULT = 1.225
+
+
+@dataclass(frozen=True)
+class RotorParameters:
+    """Rotor data (SI units unless the name says otherwise).
+
+    Attributes
+    ----------
+    blades : int
+        Number of blades N_b.
+    radius_m : float
+        Rotor radius R, m.
+    nominal_hz : float
+        Rotor frequency f_rot, Hz.
+    chord_m : float
+        Blade chord c, m (constant).
+    root_cutout : float
+        Start of the lifting span, fraction of R.
+    tip_loss : float
+        Prandtl tip-loss factor B: lift acts on r/R <= B (Johnson eq. 2-?).
+    twist_deg : float
+        Linear twist theta_tw, deg per R (pitch at r is theta_75 + theta_tw (r/R - 0.75)).
+    lift_slope : float
+        Section lift-curve slope a, 1/rad.
+    cd0 : float
+        Section profile drag coefficient.
+    mass_per_length : float
+        Blade mass per unit length m', kg/m, uniform from the hinge to the tip.
+    hinge_offset : float
+        Equivalent flap hinge offset e/R.
+    flap_frequency : float
+        Rotating flap frequency nu_beta, per rev; fixes the root spring K_beta.
+    air_density : float
+        rho, kg/m^3.
+    """
+
+    blades: int = 4
+    radius_m: float = 2.0
+    nominal_hz: float = 17.5
+    chord_m: float = 0.121
+    root_cutout: float = 0.22
+    tip_loss: float = 0.97
+    twist_deg: float = -8.0
+    lift_slope: float = 5.73
+    cd0: float = 0.010
+    mass_per_length: float = 0.85
+    hinge_offset: float = 0.075
+    flap_frequency: float = 1.11
+    air_density: float = RHO_DEFAULT
+
+    @property
+    def omega(self) -> float:
+        """Rotor speed Omega, rad/s."""
+        return 2.0 * math.pi * self.nominal_hz
+
+    @property
+    def flap_inertia(self) -> float:
+        """I_beta = int_e^R m' (r - e)^2 dr, kg m^2."""
+        return self.mass_per_length * (self.radius_m * (1 - self.hinge_offset)) ** 3 / 3.0
+
+    @property
+    def flap_static_moment(self) -> float:
+        """S_beta = int_e^R m' (r - e) dr, kg m."""
+        return self.mass_per_length * (self.radius_m * (1 - self.hinge_offset)) ** 2 / 2.0
+
+    @property
+    def lock_number(self) -> float:
+        """gamma = rho a c R^4 / I_beta."""
+        return (self.air_density * self.lift_slope * self.chord_m * self.radius_m ** 4
+                / self.flap_inertia)
+
+    @property
+    def spring_stiffness(self) -> float:
+        """K_beta, N m/rad, from nu^2 = 1 + e S_beta / I_beta + K_beta / (I_beta Omega^2)."""
+        e = self.hinge_offset * self.radius_m
+        nu2_cf = 1.0 + e * self.flap_static_moment / self.flap_inertia
+        k = (self.flap_frequency ** 2 - nu2_cf) * self.flap_inertia * self.omega ** 2
+        if k < 0:
+            raise InputError(f"rotor: flap_frequency {self.flap_frequency} is below the "
+                             f"hinge-offset value {math.sqrt(nu2_cf):.4f}/rev")
+        return k
+
+    @property
+    def solidity(self) -> float:
+        """sigma = N_b c / (pi R)."""
+        return self.blades * self.chord_m / (math.pi * self.radius_m)
+
+
+@dataclass(frozen=True)
+class FlightCondition:
+    """Operating condition.
+
+    Attributes
+    ----------
+    advance_ratio : float
+        mu = V cos(alpha_s) / (Omega R).
+    shaft_deg : float
+        Shaft angle alpha_s, deg, positive nose up (rearward tilt); the source paper's
+        S4 case has -8.7 deg (forward tilt, the free stream flows down through the disc).
+    """
+
+    advance_ratio: float = 0.0
+    shaft_deg: float = 0.0
+
+    @property
+    def inflow_freestream(self) -> float:
+        """lambda_fs = -mu tan(alpha_s): free-stream part of the inflow ratio (down +)."""
+        return -self.advance_ratio * math.tan(math.radians(self.shaft_deg))
+
+
+@dataclass(frozen=True)
+class Dissimilarity:
+    """Blade-to-blade differences.
+
+    Attributes
+    ----------
+    pitch_error_deg : tuple of float
+        Per-blade pitch (track, pitch-link) error, deg.
+    tab_deg : tuple of float
+        Per-blade trailing-edge tab deflection, deg.
+    tab_effectiveness : float
+        Zero-lift angle shift per tab deflection, deg/deg.
+    tab_span : tuple of float
+        Span of the tab, (start, end) in r/R.
+    imbalance_kg : tuple of float
+        Per-blade extra point mass, kg.
+    imbalance_radius_m : tuple of float
+        Radius of each extra mass, m.
+    """
+
+    pitch_error_deg: tuple = (0.0, 0.0, 0.0, 0.0)
+    tab_deg: tuple = (0.0, 0.0, 0.0, 0.0)
+    tab_effectiveness: float = 0.5
+    tab_span: tuple = (0.7, 0.9)
+    imbalance_kg: tuple = (0.0, 0.0, 0.0, 0.0)
+    imbalance_radius_m: tuple = (1.8, 1.8, 1.8, 1.8)
+
+
+def _fourier_derivatives(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """First and second Fourier spectral differentiation matrices on n points (n even).
+
+    Exact for every harmonic below n/2 of a periodic function sampled at 2 pi k / n
+    (Trefethen, *Spectral Methods in MATLAB*, ch. 3).
+    """
+    k = np.fft.fftfreq(n, 1.0 / n)
+    k1 = 1j * k
+    k1[n // 2] = 0.0          # the Nyquist mode has no well-defined odd derivative
+    eye = np.eye(n)
+    f = np.fft.fft(eye, axis=0)
+    d1 = np.real(np.fft.ifft(k1[:, None] * f, axis=0))
+    d2 = np.real(np.fft.ifft(-(k ** 2)[:, None] * f, axis=0))
+    return d1, d2
+
+
+class RotorModel:
+    """Steady periodic blade and hub loads of one rotor at one flight condition.
+
+    Parameters
+    ----------
+    rotor : RotorParameters
+    condition : FlightCondition
+    dissimilarity : Dissimilarity
+    n_psi : int
+        Azimuth collocation points per revolution (multiple of 2 N_b); resolves blade
+        harmonics up to n_psi/2 - 1.
+    n_radial : int
+        Gauss-Legendre stations over the lifting span.
+    """
+
+    def __init__(self, rotor: RotorParameters, condition: FlightCondition,
+                 dissimilarity: Dissimilarity, n_psi: int = 64, n_radial: int = 24):
+        nb = rotor.blades
+        if n_psi % (2 * nb):
+            raise InputError(f"n_psi {n_psi} must be a multiple of 2 N_b = {2 * nb}")
+        for name in ("pitch_error_deg", "tab_deg", "imbalance_kg", "imbalance_radius_m"):
+            if len(getattr(dissimilarity, name)) != nb:
+                raise InputError(f"dissimilarity: {name} must list {nb} blades")
+        self.rotor = rotor
+        self.condition = condition
+        self.dissimilarity = dissimilarity
+        self.n_psi = n_psi
+        self.psi = 2.0 * np.pi * np.arange(n_psi) / n_psi
+        self.d1, self.d2 = _fourier_derivatives(n_psi)
+
+        # Radial quadrature over the lifting span [root_cutout, B].
+        x, w = np.polynomial.legendre.leggauss(n_radial)
+        a, b = rotor.root_cutout, rotor.tip_loss
+        self.r = 0.5 * (b - a) * x + 0.5 * (b + a)
+        self.w = 0.5 * (b - a) * w
+        mu = condition.advance_ratio
+        self.mu = mu
+        self.ut = self.r[None, :] + mu * np.sin(self.psi)[:, None]          # (N, Nr)
+        self.abs_ut = np.abs(self.ut)
+        self.sgn_ut = np.sign(self.ut)
+        e = rotor.hinge_offset
+        self.e = e
+        self.re = self.r - e
+        gam = rotor.lock_number
+        self.gamma = gam
+        g = 0.5 * gam
+        # Flap equation  beta'' + c1 beta' + c0 beta = f  (Johnson eq. 5-?? with spring):
+        c1 = g * (self.abs_ut * self.re[None, :] ** 2) @ self.w
+        c0 = rotor.flap_frequency ** 2 + g * mu * np.cos(self.psi) * (
+            (self.abs_ut * self.re[None, :]) @ self.w)
+        self.c1 = c1
+        self.flap_matrix = self.d2 + c1[:, None] * self.d1 + np.diag(c0)
+        self.flap_inverse = np.linalg.inv(self.flap_matrix)
+        # Tab: a zero-lift angle shift over its span (radial mask on the quadrature).
+        lo, hi = dissimilarity.tab_span
+        self.tab_mask = ((self.r >= lo) & (self.r <= hi)).astype(float)
+        om = rotor.omega
+        self.q_lift = 0.5 * rotor.air_density * rotor.chord_m * rotor.lift_slope * (om * rotor.radius_m) ** 2
+        self.q_drag = 0.5 * rotor.air_density * rotor.chord_m * rotor.cd0 * (om * rotor.radius_m) ** 2
+        self.k_beta = rotor.spring_stiffness
+        self.s_beta = rotor.flap_static_moment
+        # int m' r (r - e) dr = I_beta + e S_beta  (for the Coriolis torque)
+        self.i_cf = rotor.flap_inertia + e * rotor.radius_m * rotor.flap_static_moment
+        self.disc_area = math.pi * rotor.radius_m ** 2
+        self.tip_speed = om * rotor.radius_m
+        # Blade b sits at psi + 2 pi (b-1)/N_b: an index shift on the grid.
+        self.shift = n_psi // nb
+        self.inflow_fs = condition.inflow_freestream
+
+    # ------------------------------------------------------------------ pitch
+    def blade_pitch(self, u: np.ndarray) -> np.ndarray:
+        """Pitch of each blade at 0.75 R over its own azimuth, rad, shape (N_b, n_psi).
+
+        ``u`` is the applied vector of :mod:`hhcctl.hil.controls` (deg); the blades' pitch
+        errors are added here.
+        """
+        nb = self.rotor.blades
+        u = np.asarray(u)
+        psi = self.psi
+        base = u[0] + u[1] * np.cos(psi) + u[2] * np.sin(psi)
+        for i, n in enumerate(HHC_ORDERS):
+            c, s = u[3 + nb + 2 * i], u[4 + nb + 2 * i]
+            base = base + c * np.cos(n * psi) + s * np.sin(n * psi)
+        err = np.asarray(self.dissimilarity.pitch_error_deg, dtype=float)
+        th = base[None, :] + (u[3:3 + nb] + err)[:, None]
+        return th * (np.pi / 180.0)
+
+    # ------------------------------------------------------------------ inflow
+    def inflow(self, lam0) -> np.ndarray:
+        """Inflow ratio lambda(psi, r) for a mean induced inflow lam0, shape (N, Nr).
+
+        Drees: lambda_i = lambda_0 (1 + kx r cos psi + ky r sin psi) (Johnson eq. 4-??,
+        Leishman eq. 3.164), kx = 4/3 (1 - cos chi - 1.8 mu^2)/sin chi, ky = -2 mu,
+        tan chi = mu / lambda. In hover kx = ky = 0 (uniform inflow).
+        """
+        mu = self.mu
+        lam_tot = self.inflow_fs + lam0
+        if mu > 1e-9:
+            chi = np.arctan(mu / lam_tot)
+            kx = 4.0 / 3.0 * (1.0 - np.cos(chi) - 1.8 * mu ** 2) / np.sin(chi)
+            ky = -2.0 * mu
+            shape = (1.0 + kx * self.r[None, :] * np.cos(self.psi)[:, None]
+                     + ky * self.r[None, :] * np.sin(self.psi)[:, None])
+        else:
+            shape = np.ones((self.n_psi, self.r.size))
+        return self.inflow_fs + lam0 * shape
+
+    # ------------------------------------------------------------------ loads
+    def blade_loads(self, u: np.ndarray, lam0) -> dict:
+        """Blade flap response and root loads in the rotating frame.
+
+        Returns a dict of arrays (N_b, n_psi): ``beta`` (rad), ``shear_z`` (N, up),
+        ``flap_moment`` (N m, hub moment about the blade's -y axis), ``radial`` (N,
+        outward), ``lag`` (N, in the direction of rotation), ``torque`` (N m about z).
+        """
+        th = self.blade_pitch(u)                                     # (B, N)
+        tab = np.radians(np.asarray(self.dissimilarity.tab_deg, dtype=float)
+                         * self.dissimilarity.tab_effectiveness)
+        tw = math.radians(self.rotor.twist_deg) * (self.r - 0.75)    # (Nr,)
+        theta = th[:, :, None] + tw[None, None, :] + tab[:, None, None] * self.tab_mask
+        lam = self.inflow(lam0)                                      # (N, Nr)
+        ut, aut, re, w = self.ut, self.abs_ut, self.re, self.w
+        g = 0.5 * self.gamma
+        # Right-hand side of the flap equation: pitch and inflow moments.
+        f = g * ((theta * (ut * aut)[None] - lam[None] * aut[None]) * re) @ w   # (B, N)
+        beta = f @ self.flap_inverse.T
+        dbeta = beta @ self.d1.T
+        ddbeta = beta @ self.d2.T
+        up = (lam[None] + re[None, None, :] * dbeta[:, :, None]
+              + self.mu * beta[:, :, None] * np.cos(self.psi)[None, :, None])
+        lift = self.q_lift * (theta * (ut * aut)[None] - up * aut[None])          # N/m
+        fx = (self.q_lift * (theta * up * aut[None] - self.sgn_ut[None] * up ** 2)
+              + self.q_drag * (ut * aut)[None])                                  # drag dir.
+        rr = self.rotor.radius_m
+        om2 = self.rotor.omega ** 2
+        shear_z = rr * (lift @ w) - self.s_beta * om2 * ddbeta
+        flap_moment = self.k_beta * beta + self.e * rr * shear_z
+        cor = 2.0 * om2 * beta * dbeta
+        lag = -rr * (fx @ w) + self.s_beta * cor
+        torque = -rr ** 2 * (fx @ (w * self.r)) + self.i_cf * cor
+        dm = np.asarray(self.dissimilarity.imbalance_kg, dtype=float)
+        rm = np.asarray(self.dissimilarity.imbalance_radius_m, dtype=float)
+        radial = -beta * shear_z + (dm * rm * om2)[:, None]
+        return {"beta": beta, "shear_z": shear_z, "flap_moment": flap_moment,
+                "radial": radial, "lag": lag, "torque": torque}
+
+    def hub_time(self, u: np.ndarray, lam0) -> np.ndarray:
+        """Fixed-frame hub loads over one revolution, shape (6, n_psi), LOADS order.
+
+        Blade b at fixed azimuth psi_k is at its own azimuth psi_k + 2 pi (b-1)/N_b.
+        """
+        bl = self.blade_loads(u, lam0)
+        nb = self.rotor.blades
+        idx = (np.arange(self.n_psi)[None, :] + self.shift * np.arange(nb)[:, None]) % self.n_psi
+        pb = self.psi[idx]                                            # blade azimuths
+        take = {k: np.take_along_axis(v, idx, axis=1) for k, v in bl.items()}
+        c, s = np.cos(pb), np.sin(pb)
+        fr, ft = take["radial"], take["lag"]
+        fx = (fr * c - ft * s).sum(0)
+        fy = (fr * s + ft * c).sum(0)
+        fz = take["shear_z"].sum(0)
+        mf = take["flap_moment"]
+        mx = (mf * s).sum(0)
+        my = (-mf * c).sum(0)
+        mz = take["torque"].sum(0)
+        return np.stack([fx, fy, fz, mx, my, mz])
+
+    def thrust(self, u: np.ndarray, lam0) -> float:
+        """Mean vertical force Fz, N."""
+        return self.hub_time(u, lam0)[2].mean()
+
+    def inflow_residual(self, u, lam0):
+        """g = lambda_0 - C_T / (2 sqrt(mu^2 + lambda^2)) (momentum theory, Johnson eq. 4-?)."""
+        ct = self.thrust(u, lam0) / (self.rotor.air_density * self.disc_area * self.tip_speed ** 2)
+        lam = self.inflow_fs + lam0
+        return lam0 - ct / (2.0 * np.sqrt(self.mu ** 2 + lam ** 2))
+
+    def solve_inflow(self, u: np.ndarray, tol: float = 1e-13, max_iter: int = 50) -> float:
+        """The mean induced inflow lambda_0 that satisfies momentum theory (Newton).
+
+        The derivative of the residual comes from a complex step (the model is analytic in
+        lambda_0), so every iteration costs two model evaluations.
+        """
+        u = np.asarray(u, dtype=float)
+        lam0 = 0.03
+        h = 1e-30
+        for _ in range(max_iter):
+            gc = self.inflow_residual(u, lam0 + 1j * h)
+            gv, dg = gc.real, gc.imag / h
+            if dg == 0:
+                break
+            step = gv / dg
+            lam0 = lam0 - step
+            if lam0 <= 0:
+                lam0 = 1e-4
+            if abs(step) < tol:
+                return float(lam0)
+        raise SolverError(f"inflow iteration did not converge (lambda_0 = {lam0:.6g})")
+
+    def steady_hub(self, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """Hub loads over one revolution at the converged inflow: ((6, n_psi), lambda_0)."""
+        lam0 = self.solve_inflow(u)
+        return self.hub_time(u, lam0), lam0
+
+
+def harmonics_of(samples: np.ndarray, n_max: int) -> np.ndarray:
+    """Fourier coefficients [x0, x1c, x1s, ..., xNc, xNs] of periodic samples (last axis).
+
+    conventions.md: x_nc = (2/S) sum x_j cos(n psi_j), x_ns = (2/S) sum x_j sin(n psi_j).
+    A matrix product rather than an FFT so that complex-step inputs pass through.
+    """
+    n = samples.shape[-1]
+    return samples @ harmonic_analysis_matrix(n, n_max).T
+
+
+def harmonic_analysis_matrix(n: int, n_max: int) -> np.ndarray:
+    """Matrix (2 n_max + 1, n) taking n samples of a revolution to its coefficients."""
+    psi = 2 * np.pi * np.arange(n) / n
+    k = np.arange(1, n_max + 1)
+    m = np.empty((2 * n_max + 1, n))
+    m[0] = 1.0 / n
+    m[1::2] = 2.0 / n * np.cos(np.outer(k, psi))
+    m[2::2] = 2.0 / n * np.sin(np.outer(k, psi))
+    return m
+
+
+def harmonic_synthesis_matrix(n: int, n_max: int) -> np.ndarray:
+    """Matrix (2 n_max + 1, n): coefficients @ it gives n samples of a revolution."""
+    psi = 2 * np.pi * np.arange(n) / n
+    k = np.arange(1, n_max + 1)
+    m = np.empty((2 * n_max + 1, n))
+    m[0] = 1.0
+    m[1::2] = np.cos(np.outer(k, psi))
+    m[2::2] = np.sin(np.outer(k, psi))
+    return m

@@ -1,0 +1,163 @@
+"""The noise-free steady map of the whole plant: applied pitch -> channel and hub harmonics.
+
+:class:`SteadyModel` joins the rotor (:mod:`hhcctl.hil.rotor`), the balance
+(:mod:`hhcctl.hil.balance`) and the measured pitch channels, trims the rotor to the
+scenario's targets and gives the exact linearisation: derivatives by complex step
+(Squire and Trapp 1998; Martins, Sturdza and Alonso 2003) with the momentum-inflow
+coupling closed by the implicit function theorem, so no iteration sits inside a
+derivative.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hhcctl.errors import InputError, SolverError
+from hhcctl.hil.balance import Balance
+from hhcctl.hil.controls import n_applied, zero_controls
+from hhcctl.hil.rotor import LOADS, RotorModel, harmonics_of
+
+__all__ = ["SteadyModel", "N_HARMONICS", "parse_output_label"]
+
+#: Highest harmonic kept for the fixed-frame signals (the issue asks for >= 8).
+N_HARMONICS = 16
+
+_COMPLEX_STEP = 1e-30
+
+
+def parse_output_label(label: str) -> tuple[str, int, int]:
+    """Split ``"Z1.1c"`` into (signal, n, column); column 0 is the mean (``"Z1.0"``).
+
+    Column ``2n - 1`` is the cosine, ``2n`` the sine coefficient.
+    """
+    try:
+        sig, tail = label.rsplit(".", 1)
+        if tail == "0":
+            return sig, 0, 0
+        n, part = int(tail[:-1]), tail[-1]
+    except (ValueError, IndexError):
+        raise InputError(f"output label {label!r} is not like 'Z1.1c' or 'Fz.4s'") from None
+    if part not in "cs" or n < 1 or n > N_HARMONICS:
+        raise InputError(f"output label {label!r}: harmonic must be 1..{N_HARMONICS} with c or s")
+    return sig, n, 2 * n - 1 + (part == "s")
+
+
+class SteadyModel:
+    """Rotor + balance + pitch channels of a scenario, noise free and periodic.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    """
+
+    def __init__(self, scenario):
+        self.scenario = scenario
+        self.nb = scenario.rotor.blades
+        self.rotor = RotorModel(scenario.rotor, scenario.condition, scenario.dissimilarity)
+        self.balance = Balance(scenario.balance.transducers, scenario.balance.hub_height_m)
+        for b in scenario.balance.pitch_blades:
+            if not 1 <= b <= self.nb:
+                raise InputError(f"scenario {scenario.name}: pitch blade {b} out of 1..{self.nb}")
+        self.pitch_blades = tuple(scenario.balance.pitch_blades)
+        self.channel_names = self.balance.names + [f"P{b}" for b in self.pitch_blades]
+        self.signal_names = self.channel_names + list(LOADS)
+        self.n_transducers = len(self.balance.names)
+        psi_idx = np.arange(self.rotor.n_psi)
+        self._pitch_idx = np.array([(psi_idx + self.rotor.shift * (b - 1)) % self.rotor.n_psi
+                                    for b in self.pitch_blades], dtype=int).reshape(-1, self.rotor.n_psi)
+        # Flap-mode decay per revolution: the flap equation's mean damping is c1/2 per rad.
+        self.decay_per_rev = math.exp(-math.pi * float(np.mean(self.rotor.c1)))
+
+    # ---------------------------------------------------------------- harmonics
+    def hub(self, u, lam0) -> np.ndarray:
+        """Hub load harmonics (6, 2K+1) at a given inflow (no iteration)."""
+        return harmonics_of(self.rotor.hub_time(u, lam0), N_HARMONICS)
+
+    def pitch(self, u) -> np.ndarray:
+        """Measured pitch channels' harmonics (P, 2K+1), deg, over the rotor azimuth."""
+        th = self.rotor.blade_pitch(u) * (180.0 / np.pi)              # (B, N) own azimuth
+        rows = [th[b - 1][self._pitch_idx[i]] for i, b in enumerate(self.pitch_blades)]
+        if not rows:
+            return np.zeros((0, 2 * N_HARMONICS + 1))
+        return harmonics_of(np.array(rows), N_HARMONICS)
+
+    def signals(self, hub: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+        """All signals' harmonics (channels then loads), rows in ``signal_names`` order."""
+        return np.concatenate([self.balance.reading_matrix @ hub, pitch, hub])
+
+    def steady(self, u) -> tuple[np.ndarray, float]:
+        """Converged hub harmonics (6, 2K+1) and lambda_0 at applied vector u."""
+        u = np.asarray(u, dtype=float)
+        lam0 = self.rotor.solve_inflow(u)
+        return self.hub(u, lam0), lam0
+
+    def steady_signals(self, u) -> np.ndarray:
+        """All signals' harmonics at the converged inflow, (n_signals, 2K+1)."""
+        hub, _ = self.steady(u)
+        return self.signals(hub, self.pitch(u))
+
+    # ---------------------------------------------------------------- linearisation
+    def derivatives(self, u, directions: np.ndarray) -> np.ndarray:
+        """Exact derivatives of all signals' harmonics along pitch directions.
+
+        Parameters
+        ----------
+        u : array (n_applied,)
+            Operating point, deg.
+        directions : array (n_applied, k)
+            Each column a change of the applied vector per unit of one input (deg/deg).
+
+        Returns
+        -------
+        ndarray (n_signals, 2K+1, k)
+        """
+        u = np.asarray(u, dtype=float)
+        lam0 = self.rotor.solve_inflow(u)
+        h = _COMPLEX_STEP
+        g_l = self.rotor.inflow_residual(u, lam0 + 1j * h).imag / h
+        y_l = self.signals(self.hub(u, lam0 + 1j * h).imag / h, self.pitch(u) * 0.0)
+        out = []
+        for v in np.asarray(directions, dtype=float).T:
+            uc = u + 1j * h * v
+            g_u = self.rotor.inflow_residual(uc, lam0).imag / h
+            y_u = self.signals(self.hub(uc, lam0).imag / h, self.pitch(uc).imag / h)
+            out.append(y_u - y_l * (g_u / g_l))
+        return np.stack(out, axis=-1)
+
+    # ---------------------------------------------------------------- trim
+    def trim(self) -> dict:
+        """Primary controls that meet the scenario's trim targets (Newton iteration).
+
+        Returns
+        -------
+        dict
+            Controls dict (header form) with no offsets or HHC.
+        """
+        t = self.scenario.trim
+        nb = self.nb
+        u = np.zeros(n_applied(nb))
+        u[0] = 6.0
+        if t.frame == "hub":
+            idx, target = [0], np.array([t.thrust_N])
+            rows = [2]
+        else:
+            a = math.radians(self.scenario.condition.shaft_deg)
+            fwx, fwz = -t.propulsive_N, t.thrust_N       # wind x points downstream
+            target = np.array([fwx * math.sin(a) + fwz * math.cos(a),
+                               fwx * math.cos(a) - fwz * math.sin(a), t.side_N])
+            idx, rows = [0, 1, 2], [2, 0, 1]
+        dirs = np.zeros((u.size, len(idx)))
+        for j, i in enumerate(idx):
+            dirs[i, j] = 1.0
+        for _ in range(30):
+            hub, _lam = self.steady(u)
+            f = hub[rows, 0]
+            err = f - target
+            if np.max(np.abs(err)) < 1e-7 * max(1.0, abs(t.thrust_N)):
+                return zero_controls(nb, u[0], u[1], u[2])
+            jac = self.derivatives(u, dirs)[self.n_transducers + len(self.pitch_blades) + np.array(rows), 0, :]
+            u[idx] = u[idx] - np.linalg.solve(jac, err)
+        raise SolverError(f"scenario {self.scenario.name}: trim did not converge "
+                          f"(residual {err.tolist()})")
