@@ -19,7 +19,7 @@ from hhcctl.errors import FormatError
 from hhcctl.pipelines.excitation import controls_fragment
 from hhcctl.pipelines.tmatrix import write_json_atomic
 
-__all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256"]
+__all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256", "propose"]
 
 FORMAT = "hhcctl-proposal"
 VERSION = 1
@@ -137,3 +137,106 @@ class Proposal:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise FormatError(f"not JSON: {exc}", str(path), "json") from exc
         return cls.from_json(doc, str(path))
+
+
+def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
+            thrust_compensation: bool | None = None, constraint: str | None = None,
+            form: str | None = None, max_step: float | None = None,
+            min_adjust: float | None = None, solver: str | None = None,
+            w_F=None, w_gamma=None, w_dgamma=None, defaults: dict | None = None,
+            allow_unsteady: bool = False) -> Proposal:
+    """The next control vector from a T file and the current recording.
+
+    Parameters
+    ----------
+    tmatrix : str, Path or TMatrix
+        The identified T.
+    recording : str or Path
+        The current recording (``.tdx`` / ``.mcap``): F_k from its steady-state analysis
+        of T's rows, gamma_k from its header controls.
+    limit : float
+        delta, deg.
+    thrust, thrust_compensation, constraint, form, max_step, min_adjust, solver,
+    w_F, w_gamma, w_dgamma
+        Controller settings; ``None`` takes the default (docs/controller.md).
+    defaults : dict, optional
+        From :func:`hhcctl.pipelines.defaults.load_defaults`.
+    allow_unsteady : bool
+        Propose even when the current recording is not steady.
+
+    Returns
+    -------
+    Proposal
+
+    Raises
+    ------
+    InputError
+        Bad files or settings.
+    RefusedError
+        The recording is not steady.
+    SolverError
+        The backend failed or its answer failed verification.
+    """
+    import datetime as dt
+
+    from hhcctl.errors import RefusedError
+    from hhcctl.pipelines import defaults as _defaults
+    from hhcctl.pipelines.analysis import analyze
+    from hhcctl.pipelines.controller import ControlSpec, amplitudes, reduction_pct, solve_control
+    from hhcctl.pipelines.identification import gamma_from_controls
+    from hhcctl.pipelines.tmatrix import TMatrix, file_sha256
+
+    tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
+    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals),
+                  hub=tm.hub)
+    if not res.steady and not allow_unsteady:
+        raise RefusedError("current recording is not steady: " + "; ".join(res.unsteady()),
+                           str(recording))
+    F = res.vector(tm.rows)
+    labels = tm.control_labels
+    gamma_prev = gamma_from_controls(res.controls, tm.mode, str(recording), len(labels)
+                                     if tm.mode == "tracking" else None)
+    if gamma_prev.size != len(labels):
+        raise InputError(f"recording has {gamma_prev.size} controls, T has {len(labels)}",
+                         str(recording))
+    get = lambda k, v: _defaults.get(defaults, f"controller.{k}") if v is None else v  # noqa
+    comp = get("thrust_compensation", thrust_compensation)
+    spec = ControlSpec.from_defaults(
+        tm.mode, labels, tm.rows, tm.active, limit, defaults, thrust=thrust,
+        constraint=constraint, form=form, max_step=max_step, min_adjust=min_adjust,
+        w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp)
+    if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
+        # HHC harmonics leave the mean thrust alone to first order; nothing to hold
+        spec.thrust = "free"
+    name = get("solver", solver)
+    out = solve_control(spec, F, gamma_prev, solver=name,
+                        limit_tol=float(get("limit_tol", None)),
+                        kkt_tol=float(get("kkt_tol", None)))
+    amp_now = amplitudes(tm.rows, F)
+    amp_pred = amplitudes(tm.rows, out.F_pred)
+    return Proposal(
+        mode=tm.mode,
+        gamma_deg=[float(v) for v in out.gamma],
+        gamma_prev_deg=[float(v) for v in gamma_prev],
+        labels=list(labels),
+        limits={"delta_deg": float(limit), "constraint": spec.constraint,
+                "form": spec.form, "max_step_deg": None if spec.max_step is None
+                else float(spec.max_step)},
+        thrust={"policy": spec.thrust, "compensation": bool(comp),
+                "predicted_change_N": out.thrust_change_N},
+        predicted={"coefficients": {r: float(v) for r, v in zip(tm.rows, out.F_pred)},
+                   "amplitudes": amp_pred,
+                   "reduction_pct": reduction_pct(amp_now, amp_pred),
+                   "coefficients_current": {r: float(v) for r, v in zip(tm.rows, F)},
+                   "amplitudes_current": amp_now},
+        active_constraints=list(out.active),
+        solver={"name": out.solver, "iterations": int(out.iterations), "status": out.status,
+                "solve_time_s": float(out.solve_time_s),
+                "step_time_s": float(out.step_time_s),
+                "verification": {k: (float(v) if isinstance(v, (int, float)) else v)
+                                 for k, v in out.verification.items()}},
+        tmatrix={"path": tm.path, "sha256": tm.sha256},
+        recording={"path": str(recording), "sha256": file_sha256(recording)},
+        created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+        .replace("+00:00", "Z"),
+    )

@@ -1,0 +1,149 @@
+"""Identification commands: ``excite``, ``identify``, ``tmatrix show``."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from hhcctl.errors import InputError
+
+__all__ = ["excite_cmd", "identify_cmd", "tmatrix_cmd", "format_tmatrix"]
+
+
+def _harmonics(text: str) -> list[int]:
+    try:
+        out = sorted({int(t) for t in text.split(",") if t.strip()})
+    except ValueError:
+        raise InputError(f"--harmonics {text!r}: use whole numbers like 1 or 0,1") from None
+    if not out or min(out) < 0:
+        raise InputError(f"--harmonics {text!r}: orders must be >= 0")
+    return out
+
+
+def _signals(text: str | None):
+    if text is None:
+        return None
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise InputError("--signals is empty")
+    return names
+
+
+@click.command("excite")
+@click.option("--mode", type=click.Choice(["tracking", "hhc"]), required=True)
+@click.option("--limit", type=float, required=True, help="Limit delta, deg.")
+@click.option("--points", type=int, required=True, help="Number of random points.")
+@click.option("--shape", type=click.Choice(["box", "l1", "circle"]), default=None,
+              help="Region (default: box for tracking, l1 for hhc).")
+@click.option("--zero-sum", is_flag=True, help="Tracking: offsets that sum to zero.")
+@click.option("--seed", type=int, default=None, help="Random seed (reproducible).")
+@click.option("--blades", type=int, default=4, show_default=True)
+@click.option("--thrust-compensation", is_flag=True,
+              help="Mark every point for the feed-forward collective correction.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True)
+def excite_cmd(mode, limit, points, shape, zero_sum, seed, blades, thrust_compensation,
+               output):
+    """Write a random identification schedule within the limits."""
+    from hhcctl.pipelines.excitation import make_schedule
+
+    sch = make_schedule(mode, limit, points, shape=shape, zero_sum=zero_sum, seed=seed,
+                        n_blades=blades, thrust_compensation=thrust_compensation)
+    sch.write(output)
+    click.echo(f"{output}: {points} {mode} points within {limit:g} deg ({sch.shape}"
+               f"{', zero-sum' if zero_sum else ''})")
+
+
+@click.command("identify")
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--mode", type=click.Choice(["tracking", "hhc"]), required=True)
+@click.option("--signals", default=None,
+              help="Comma-separated signals (default Z1,Z2,Z3,Z4 / Fx,Fy,Fz,Mx).")
+@click.option("--hub", is_flag=True, help="Hub loads from the balance calibration.")
+@click.option("--harmonics", default="1", show_default=True, help="Orders n, e.g. 1 or 4.")
+@click.option("--method", type=click.Choice(["rls", "batch"]), default=None,
+              help="Default: batch (TOML: identification.method).")
+@click.option("--forgetting", type=float, default=None, help="RLS forgetting factor alpha.")
+@click.option("--p0", type=float, default=None, help="RLS initial covariance P0 = p0*I.")
+@click.option("--rls-form", type=click.Choice(["textbook", "printed"]), default=None)
+@click.option("--weighted", is_flag=True, default=None, help="Batch: weight by variance.")
+@click.option("--columns", type=int, default=None, help="Fixed T width (default 8, 0: none).")
+@click.option("--outlier-threshold", type=float, default=None)
+@click.option("--drop-outliers", is_flag=True, default=None)
+@click.option("--config", type=click.Path(dir_okay=False), default=None,
+              help="TOML file overriding the defaults.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True)
+def identify_cmd(files, mode, signals, hub, harmonics, method, forgetting, p0, rls_form,
+                 weighted, columns, outlier_threshold, drop_outliers, config, output):
+    """Identify the transfer matrix T from FILES (one identification point each)."""
+    from hhcctl.pipelines.defaults import load_defaults
+    from hhcctl.pipelines.identification import identify
+
+    tm = identify(list(files), mode, _signals(signals), _harmonics(harmonics), hub,
+                  method=method, forgetting=forgetting, p0=p0, rls_form=rls_form,
+                  weighted=weighted or None, columns=columns,
+                  outlier_threshold=outlier_threshold, drop_outliers=drop_outliers or None,
+                  defaults=load_defaults(config))
+    tm.write(output)
+    click.echo(format_tmatrix(tm))
+    click.echo(f"written {output} (sha256 {tm.sha256[:16]}...)")
+
+
+def format_tmatrix(tm) -> str:
+    """A readable table of a T matrix and its quality figures."""
+    q = tm.quality
+    lines = [f"T ({tm.mode}, {tm.method}): {len(tm.rows)} rows x {len(tm.columns)} columns, "
+             f"{sum(tm.populated)} populated; {q.get('points_used', '?')} points"]
+    cols = tm.control_labels
+    lines.append(" " * 10 + "".join(f"{c:>11}" for c in cols) + f"{'F0':>11}{'resid':>9}"
+                 f"{'noise':>9}{'loo':>9}")
+    for i, r in enumerate(tm.rows):
+        vals = "".join(f"{v:11.2f}" for v in tm.active[i])
+        f0 = f"{tm.F0[i]:11.2f}" if tm.F0 is not None else " " * 11
+        extra = "".join(f"{q.get(k, {}).get(r, float('nan')):9.3g}"
+                        for k in ("residual_rms", "noise_floor", "loo_rms"))
+        lines.append(f"{r:<10}{vals}{f0}{extra}")
+    if tm.std_error is not None:
+        se = tm.std_error[:, [i for i, p in enumerate(tm.populated) if p]]
+        lines.append(f"standard errors: max {se.max():.3g}, median {float(_median(se)):.3g} "
+                     f"({tm.units.get('T', {}).get(tm.rows[0], '')})")
+    sv = q.get("singular_values")
+    if sv:
+        lines.append("excitation singular values (deg): " + ", ".join(f"{v:.3g}" for v in sv)
+                     + f"; condition {q.get('condition', float('nan')):.3g}")
+    if q.get("outliers"):
+        how = "dropped" if q.get("outliers_dropped") else "kept (use --drop-outliers)"
+        lines.append(f"outliers ({how}): " + ", ".join(q["outliers"]))
+    for e in q.get("excluded", []):
+        lines.append(f"left out: {e['path']}: {e['reason']}")
+    return "\n".join(lines)
+
+
+def _median(a):
+    import numpy as np
+
+    return np.median(a)
+
+
+@click.group("tmatrix")
+def tmatrix_cmd():
+    """Inspect a T-matrix file and its quality figures."""
+
+
+@tmatrix_cmd.command("show")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the file's JSON document.")
+def tmatrix_show(file, as_json):
+    """Print T-matrix FILE with its quality figures."""
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    tm = TMatrix.read(file)
+    if as_json:
+        click.echo(json.dumps(tm.to_json(), indent=1))
+        return
+    click.echo(format_tmatrix(tm))
+    op = tm.operating_point
+    if op:
+        click.echo("operating point: " + ", ".join(f"{k}={v}" for k, v in op.items()
+                                                   if v is not None))
+    click.echo(f"created {tm.created_utc}; sha256 {tm.sha256}")

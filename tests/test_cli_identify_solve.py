@@ -1,0 +1,164 @@
+"""The excite / identify / tmatrix / solve commands through click's CliRunner."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hhcctl.cli import cli
+from hhcctl.pipelines.excitation import make_schedule
+from hhcctl.pipelines.proposal import Proposal, canonical_sha256
+from hhcctl.pipelines.tmatrix import file_sha256
+from synthetic_plant import tracking_plant, write_recording, write_schedule
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    T, F0 = tracking_plant(1)
+    d = tmp_path_factory.mktemp("cli")
+    paths = write_schedule(d, T, F0, make_schedule("tracking", 0.3, 10, seed=3).points)
+    base = write_recording(d / "base.tdx", F0, np.zeros(4),
+                           start_utc="2026-01-02T00:00:00.000Z")
+    r = CliRunner().invoke(cli, ["identify", *map(str, paths), "--mode", "tracking",
+                                 "--signals", "Z1,Z2,Z3,Z4", "--harmonics", "1",
+                                 "-o", str(d / "T.json")])
+    assert r.exit_code == 0, r.output
+    return d, paths, base, T, F0
+
+
+def _run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def test_identify_writes_a_t_file_and_prints_quality(work):
+    d, *_ = work
+    doc = json.loads((d / "T.json").read_text())
+    assert doc["format"] == "hhcctl-tmatrix" and doc["method"] == "batch"
+    r = _run("tmatrix", "show", d / "T.json")
+    assert r.exit_code == 0
+    assert "condition" in r.output and "dtheta_04" in r.output and "sha256" in r.output
+
+
+def test_identify_rls_option(work, tmp_path):
+    d, paths, *_ = work
+    r = _run("identify", *paths, "--mode", "tracking", "--method", "rls", "--forgetting",
+             "0.95", "-o", tmp_path / "T.json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "T.json").read_text())
+    assert doc["method"] == "rls" and doc["parameters"]["forgetting"] == 0.95
+
+
+def test_solve_writes_a_verifiable_proposal(work):
+    d, paths, base, T, F0 = work
+    out = d / "p.json"
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert "predicted reduction" in r.output
+    doc = json.loads(out.read_text())
+    for key in ("format", "version", "mode", "gamma_deg", "gamma_prev_deg", "labels",
+                "limits", "thrust", "predicted", "active_constraints", "solver", "tmatrix",
+                "recording", "created_utc", "integrity"):
+        assert key in doc
+    assert doc["format"] == "hhcctl-proposal" and doc["version"] == 1
+    assert doc["tmatrix"]["sha256"] == file_sha256(d / "T.json")
+    assert doc["recording"]["sha256"] == file_sha256(base)
+    assert doc["integrity"]["sha256"] == canonical_sha256(doc)
+    assert abs(sum(doc["gamma_deg"])) < 1e-9                 # thrust hold
+    assert max(abs(g) for g in doc["gamma_deg"]) <= 0.3 + 1e-9
+    p = Proposal.load(out)
+    assert p.controls_dict() == {"offsets_deg": pytest.approx(doc["gamma_deg"], abs=1e-11),
+                                 "thrust_compensation": False}
+    assert doc["predicted"]["reduction_pct"] > 80
+
+
+def test_tampered_proposal_fails_integrity(work, tmp_path):
+    d, paths, base, *_ = work
+    out = tmp_path / "p.json"
+    assert _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3", "-o", out,
+                "--thrust-compensation").exit_code == 0
+    doc = json.loads(out.read_text())
+    assert Proposal.load(out).controls_dict()["thrust_compensation"] is True
+    doc["gamma_deg"][0] += 0.1
+    out.write_text(json.dumps(doc))
+    from hhcctl.errors import FormatError
+    with pytest.raises(FormatError, match="integrity"):
+        Proposal.load(out)
+
+
+@pytest.mark.parametrize("extra", [["--constraint", "circle"], ["--form", "xpm"],
+                                   ["--solver", "interior-point"], ["--solver", "daqp"],
+                                   ["--max-step", "0.05"], ["--thrust", "free"],
+                                   ["--min-adjust", "0.001"]])
+def test_solve_options(work, tmp_path, extra):
+    d, paths, base, *_ = work
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3",
+             "-o", tmp_path / "p.json", *extra)
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "p.json").read_text())
+    if extra[0] == "--max-step":
+        assert max(abs(g) for g in doc["gamma_deg"]) <= 0.05 + 1e-9
+
+
+def test_refusals_and_bad_input_exit_codes(work, tmp_path):
+    d, paths, base, T, F0 = work
+    # insufficient excitation: exit 1 with the columns named
+    r = _run("identify", *paths[:3], "--mode", "tracking", "-o", tmp_path / "T.json")
+    assert r.exit_code == 1 and "insufficient excitation" in r.output
+    assert "Traceback" not in r.output
+    assert not (tmp_path / "T.json").exists()
+    # a solver that is not installed: exit 2, lists the installed ones
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3", "--solver", "nope",
+             "-o", tmp_path / "p.json")
+    assert r.exit_code == 2 and "installed:" in r.output
+    # (tracking's circle is per blade, i.e. the box: any backend takes it)
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3", "--solver", "daqp",
+             "--constraint", "circle", "-o", tmp_path / "circle.json")
+    assert r.exit_code == 0
+    # a T file that is not one
+    (tmp_path / "bad.json").write_text("[1, 2")
+    r = _run("solve", "--tmatrix", tmp_path / "bad.json", base, "--limit", "0.3",
+             "-o", tmp_path / "p.json")
+    assert r.exit_code == 2 and "bad.json" in r.output and "not JSON" in r.output
+    # a missing recording
+    r = _run("solve", "--tmatrix", d / "T.json", tmp_path / "none.tdx", "--limit", "0.3",
+             "-o", tmp_path / "p.json")
+    assert r.exit_code == 2 and "none.tdx" in r.output
+    # bad limit
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "-1", "-o", tmp_path / "p.json")
+    assert r.exit_code == 2 and "limit" in r.output
+    assert not (tmp_path / "p.json").exists()
+    # an unsteady current recording is refused (exit 1)
+    bad = write_recording(tmp_path / "drift.tdx", F0, np.zeros(4), drift=0.5)
+    r = _run("solve", "--tmatrix", d / "T.json", bad, "--limit", "0.3", "-o", tmp_path / "p.json")
+    assert r.exit_code == 1 and "not steady" in r.output
+    # a TOML setting that does not exist
+    (tmp_path / "c.toml").write_text("[controller]\nnope = 1\n")
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3", "--config",
+             tmp_path / "c.toml", "-o", tmp_path / "p.json")
+    assert r.exit_code == 2 and "unknown setting" in r.output
+
+
+def test_toml_overrides_the_defaults(work, tmp_path):
+    d, paths, base, *_ = work
+    (tmp_path / "c.toml").write_text('[controller]\nsolver = "interior-point"\n'
+                                     'max_step = 0.02\n')
+    r = _run("solve", "--tmatrix", d / "T.json", base, "--limit", "0.3", "--config",
+             tmp_path / "c.toml", "-o", tmp_path / "p.json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "p.json").read_text())
+    assert doc["solver"]["name"] == "interior-point"
+    assert doc["limits"]["max_step_deg"] == 0.02
+
+
+def test_excite_writes_a_schedule(tmp_path):
+    r = _run("excite", "--mode", "tracking", "--limit", "0.3", "--points", "10", "--seed", "4",
+             "--zero-sum", "-o", tmp_path / "s.json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "s.json").read_text())
+    pts = np.array(doc["points_deg"])
+    assert pts.shape == (10, 4) and np.abs(pts.sum(axis=1)).max() < 1e-12
+    assert doc["controls"][0]["offsets_deg"] == pytest.approx(list(pts[0]))
+    r = _run("excite", "--mode", "hhc", "--limit", "0.2", "--points", "3", "--zero-sum",
+             "-o", tmp_path / "s2.json")
+    assert r.exit_code == 2 and "zero-sum" in r.output
