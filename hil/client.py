@@ -17,6 +17,7 @@ import os
 import secrets
 import socket
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from hhcctl.errors import FormatError, InputError, RefusedError
@@ -107,6 +108,9 @@ class RigClient:
         self._seq = 0
         self.attempts = 0
         self.ignored = 0
+        # Stream datagrams that arrive while a request waits for its ack are kept here
+        # for :meth:`summaries`, so renewing a subscription loses nothing.
+        self._stash: deque = deque(maxlen=4096)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             # connect(): the kernel drops datagrams from anyone but the rig's address.
@@ -181,6 +185,9 @@ class RigClient:
                 frame = self._recv(resend_at)
                 if frame is None:
                     break
+                if frame.type == P.MsgType.SUMMARY and frame.link_id == 0:
+                    self._stash.append(frame)
+                    continue
                 if (frame.link_id != 0 or frame.type not in (P.MsgType.ACK, P.MsgType.NACK)
                         or frame.payload.get("re") not in sent
                         or frame.payload.get("re_link") != self.link_id):
@@ -274,7 +281,7 @@ class RigClient:
                     self.subscribe(lease_s)
                     renew = now + lease_s / 3
                 stop_at = min(renew, end) if end is not None else renew
-                frame = self._recv(stop_at)
+                frame = self._stash.popleft() if self._stash else self._recv(stop_at)
                 if frame is None or frame.type != P.MsgType.SUMMARY or frame.link_id != 0:
                     continue
                 if frame.seq <= last_seq or frame.payload.get("link") != self.link_id:

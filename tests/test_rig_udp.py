@@ -28,7 +28,12 @@ from hhcctl.hil.server import start_in_thread
 
 
 def _plant():
-    return FakePlant()
+    """The real plant once it is in the tree; the fake one with its interface until then."""
+    try:
+        from hhcctl.hil.plant import RotorPlant, load_scenario
+    except ImportError:
+        return FakePlant()
+    return RotorPlant(load_scenario("paper-hover-tracking"), seed=1)
 
 
 @pytest.fixture
@@ -399,3 +404,55 @@ def test_journal_lines_are_whole_and_fsynced(tmp_path):
     from hhcctl.errors import FormatError
     with pytest.raises(FormatError, match="line 6"):
         read_journal(j.path)
+
+
+def test_proposal_written_by_the_controller_loads_here(tmp_path):
+    from hhcctl.pipelines.proposal import Proposal as ControllerProposal
+
+    tfile = tmp_path / "T.json"
+    tfile.write_text("{}")
+    ControllerProposal(
+        mode="tracking", gamma_deg=[0.15, -0.18, -0.18, 0.21], gamma_prev_deg=[0.0] * 4,
+        labels=["dtheta_01", "dtheta_02", "dtheta_03", "dtheta_04"],
+        limits={"delta_deg": 0.3, "constraint": "box", "max_step_deg": None},
+        thrust={"policy": "hold", "compensation": True, "predicted_change_N": -11.8},
+        predicted={"coefficients": {}, "amplitudes": {}, "reduction_pct": 94.2},
+        active_constraints=[], solver={"name": "test"},
+        tmatrix={"path": "T.json", "sha256": hashlib.sha256(b"{}").hexdigest()},
+        recording={"path": "r.tdx", "sha256": "0" * 64}, created_utc="2026-01-01T00:00:00Z",
+    ).write(tmp_path / "p.json")
+    p = load_proposal(tmp_path / "p.json")
+    assert p.gamma_deg == [0.15, -0.18, -0.18, 0.21] and p.thrust_compensation and p.tmatrix_check == "verified"
+
+
+def test_serve_command_in_its_own_process(tmp_path, keyfile):
+    pytest.importorskip("hhcctl.hil.plant")
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    log = tmp_path / "rig.log"
+    proc = subprocess.Popen([sys.executable, "-m", "hhcctl.cli", "rig", "serve", "--scenario",
+                             "paper-hover-tracking", "--key", keyfile, "--port", str(port), "--speed", "5",
+                             "--export", str(tmp_path / "exp"), "--log", str(log), "--duration", "20"],
+                            stderr=subprocess.PIPE)
+    try:
+        with RigClient(("127.0.0.1", port), load_key(keyfile), timeout_s=15.0, retry_s=0.1) as c:
+            st = c.status()
+            assert st.raw["scenario"] == "paper-hover-tracking" and st.raw["address"] == f"127.0.0.1:{port}"
+            ack = c.set_controls("tracking", [0.1, 0.0, 0.0, 0.0], command_id="fromtest")
+            assert not ack["duplicate"]
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.sendto(b"junk", ("127.0.0.1", port))
+        sock.close()
+        time.sleep(0.2)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    text = log.read_text()
+    assert "accepted set_controls" in text and "refused malformed" in text and "no reply" in text
+    # The emulator refuses a key file that others can read.
+    os.chmod(keyfile, 0o644)
+    r = subprocess.run([sys.executable, "-m", "hhcctl.cli", "rig", "serve", "--scenario", "paper-hover-tracking",
+                        "--key", keyfile, "--port", str(port)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "chmod 600" in r.stderr
