@@ -318,21 +318,44 @@ def _compression_type(compression: str):
     return table[compression]
 
 
+def _counts_from_values(values: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """ADC counts recovered from float32 physical values, ``rint((v - offset) / scale)``.
+
+    ``values`` has shape ``(..., C, S)``; scale and offset have shape (C,). Writer and
+    reader run this same IEEE computation, so where the writer found it exact the reader
+    gets the counts back bit for bit.
+    """
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        v = values.astype(np.float64)
+        v -= offset[:, None]
+        v /= scale[:, None]
+        return np.rint(v)
+
+
 def _revolution_messages(counts: np.ndarray, rev_index, t_pulse, period, status,
                          scale, offset, channel_heads, azimuth_field) -> list[bytes]:
-    """Encode R revolutions as ``hhcctl.Revolution`` messages (one vectorised pass per batch)."""
+    """Encode R revolutions as ``hhcctl.Revolution`` messages (one vectorised pass per batch).
+
+    The counts field of a channel is written only where the float32 values do not give
+    the counts back exactly (:func:`_counts_from_values`), so the archive is lossless
+    without storing every sample twice.
+    """
     R, S, C = counts.shape
     by_channel = np.ascontiguousarray(counts.transpose(0, 2, 1))  # (R, C, S)
     values = (by_channel * scale[None, :, None] + offset[None, :, None]).astype("<f4")
+    exact = (_counts_from_values(values, scale, offset) == by_channel).all(axis=2)  # (R, C)
     vbytes = values.tobytes()
     vb = 4 * S
-    data, nbytes = encode_varints(zigzag32(by_channel))
-    seg = nbytes.reshape(R * C, S).sum(axis=1)
-    ends = np.cumsum(seg).tolist()
-    cbytes = data.tobytes()
+    need = np.flatnonzero(~exact.ravel())
+    cseg = {}
+    if need.size:
+        data, nbytes = encode_varints(zigzag32(by_channel.reshape(R * C, S)[need]))
+        ends = np.cumsum(nbytes.reshape(need.size, S).sum(axis=1))
+        starts = ends - nbytes.reshape(need.size, S).sum(axis=1)
+        cbytes = data.tobytes()
+        cseg = {int(k): cbytes[a:b] for k, a, b in zip(need, starts.tolist(), ends.tolist())}
     out = []
     k = 0
-    start = 0
     for r in range(R):
         # proto3 canonical form: scalars in field order, zero values omitted.
         parts = []
@@ -342,12 +365,10 @@ def _revolution_messages(counts: np.ndarray, rev_index, t_pulse, period, status,
                 parts.append(field_varint(num, int(val)))
         parts.append(azimuth_field)
         for c in range(C):
-            end = ends[k]
-            sub = (channel_heads[c]
-                   + field_bytes(_F_CH_VALUES, vbytes[k * vb:(k + 1) * vb])
-                   + field_packed_varints(_F_CH_COUNTS, cbytes[start:end]))
+            sub = channel_heads[c] + field_bytes(_F_CH_VALUES, vbytes[k * vb:(k + 1) * vb])
+            if k in cseg:
+                sub += field_packed_varints(_F_CH_COUNTS, cseg[k])
             parts.append(field_bytes(_F_CHANNELS, sub))
-            start = end
             k += 1
         out.append(b"".join(parts))
     return out
@@ -675,50 +696,65 @@ def _walk(mm, size: int, path: str) -> _Walk:
     return wk
 
 
-def _decode_revolutions(msgs, S: int, names: list[str], path: str):
+def _decode_revolutions(msgs, S: int, channels, path: str):
     """Per-revolution arrays and (R, S, C) int16 counts from ``hhcctl.Revolution`` messages."""
+    names = [c.name for c in channels]
+    scale = np.array([c.scale for c in channels], dtype=float)
+    offset = np.array([c.offset for c in channels], dtype=float)
     R, C = len(msgs), len(names)
     heads = np.zeros((R, 4), dtype=np.uint64)
-    payloads = []
-    for r, m in enumerate(msgs):
-        try:
-            got = []
-            for num, wt, val in iter_fields(m.data):
-                if num in (_F_REV_INDEX, _F_T_PULSE, _F_PERIOD, _F_STATUS) and wt == 0:
-                    heads[r, num - 1] = val
-                elif num == _F_SPR and wt == 0 and val != S:
-                    raise WireError(f"samples_per_rev {val}, header says {S}")
-                elif num == _F_CHANNELS and wt == 2:
-                    name, counts = None, None
-                    for n2, w2, v2 in iter_fields(val):
-                        if n2 == _F_CH_NAME and w2 == 2:
-                            name = bytes(v2).decode("utf-8")
-                        elif n2 == _F_CH_COUNTS and w2 == 2:
-                            counts = v2
-                    if counts is None:
-                        raise WireError(f"channel {name!r} has no counts")
-                    got.append(name)
-                    payloads.append(counts)
-            if got != names:
-                raise WireError(f"channels {got} differ from the header's {names}")
-        except (WireError, UnicodeDecodeError) as exc:
-            raise FormatError(f"revolution message {r} (log_time {m.log_time}) does not "
-                              f"decode: {exc}", path, fault="message") from None
-    if R == 0:
-        return heads, np.zeros((0, S, C), np.int16)
-    lengths = np.fromiter((len(p) for p in payloads), dtype=np.int64, count=len(payloads))
-    flat = np.frombuffer(b"".join(payloads), dtype=np.uint8)
-    per = np.add.reduceat((flat < 0x80).astype(np.int64), np.cumsum(lengths) - lengths)
-    if (lengths == 0).any() or (per != S).any():
-        bad = int(np.flatnonzero((lengths == 0) | (per != S))[0])
-        raise FormatError(f"revolution message {bad // C}, channel {names[bad % C]}: counts "
-                          f"hold {int(per[bad]) if lengths[bad] else 0} values, expected {S}",
-                          path, fault="message")
-    vals = unzigzag32(decode_varints(flat))
-    if vals.size and (vals.min() < -32768 or vals.max() > 32767):
-        raise FormatError("counts outside int16", path, fault="message")
-    counts = vals.astype(np.int16).reshape(R, C, S).transpose(0, 2, 1)
-    return heads, np.ascontiguousarray(counts)
+    counts = np.empty((R, S, C), dtype=np.int16)
+    batch = max(1, (4 << 20) // (S * C))  # revolutions per vectorised step (bounds memory)
+    for b0 in range(0, R, batch):
+        rows = msgs[b0:b0 + batch]
+        values, stored = [], {}
+        for r, m in enumerate(rows, start=b0):
+            try:
+                got = []
+                for num, wt, val in iter_fields(m.data):
+                    if num in (_F_REV_INDEX, _F_T_PULSE, _F_PERIOD, _F_STATUS) and wt == 0:
+                        heads[r, num - 1] = val
+                    elif num == _F_SPR and wt == 0 and val != S:
+                        raise WireError(f"samples_per_rev {val}, header says {S}")
+                    elif num == _F_CHANNELS and wt == 2:
+                        name, vals = None, None
+                        for n2, w2, v2 in iter_fields(val):
+                            if n2 == _F_CH_NAME and w2 == 2:
+                                name = bytes(v2).decode("utf-8")
+                            elif n2 == _F_CH_VALUES and w2 == 2:
+                                vals = v2
+                            elif n2 == _F_CH_COUNTS and w2 == 2:
+                                stored[(r - b0) * C + len(got)] = v2
+                        if vals is None or len(vals) != 4 * S:
+                            raise WireError(f"channel {name!r} holds "
+                                            f"{0 if vals is None else len(vals) // 4} values, "
+                                            f"expected {S}")
+                        got.append(name)
+                        values.append(vals)
+                if got != names:
+                    raise WireError(f"channels {got} differ from the header's {names}")
+            except (WireError, UnicodeDecodeError) as exc:
+                raise FormatError(f"revolution message {r} (log_time {m.log_time}) does not "
+                                  f"decode: {exc}", path, fault="message") from None
+        n = len(rows)
+        v32 = np.frombuffer(b"".join(values), dtype="<f4").reshape(n, C, S)
+        rec = _counts_from_values(v32, scale, offset).reshape(n * C, S)
+        for k, payload in stored.items():
+            try:
+                c = unzigzag32(decode_varints(payload))
+            except WireError as exc:
+                raise FormatError(f"revolution message {b0 + k // C}, channel "
+                                  f"{names[k % C]}: {exc}", path, fault="message") from None
+            if c.size != S:
+                raise FormatError(f"revolution message {b0 + k // C}, channel {names[k % C]}: "
+                                  f"counts hold {c.size} values, expected {S}", path,
+                                  fault="message")
+            rec[k] = c
+        if not np.isfinite(rec).all() or rec.min() < -32768 or rec.max() > 32767:
+            raise FormatError(f"revolution messages {b0}..{b0 + n - 1}: samples outside the "
+                              "int16 count range", path, fault="message")
+        counts[b0:b0 + n] = rec.reshape(n, C, S).transpose(0, 2, 1)
+    return heads, counts
 
 
 def read_mcap(path) -> Recording:
@@ -796,7 +832,7 @@ def read_mcap(path) -> Recording:
     is_rev = np.fromiter((m.channel_id == rev_id for m in wk.messages), dtype=bool,
                          count=len(wk.messages))
     msgs = [m for m, keep in zip(wk.messages, is_rev) if keep]
-    heads, counts = _decode_revolutions(msgs, S, names, path)
+    heads, counts = _decode_revolutions(msgs, S, channels, path)
     rev_index = heads[:, 0].astype(np.uint32)
     status = heads[:, 3].astype(np.uint16)
     overrange = ((counts == -32768) | (counts == 32767)).any(axis=1)

@@ -121,15 +121,15 @@ def field_packed_varints(number: int, encoded: bytes) -> bytes:
 
 
 def zigzag32(values: np.ndarray) -> np.ndarray:
-    """Zigzag encoding of ``sint32`` values: 0, -1, 1, -2 -> 0, 1, 2, 3 (as uint64)."""
-    v = np.asarray(values, dtype=np.int64)
-    return ((v << 1) ^ (v >> 63)).astype(np.uint64)
+    """Zigzag encoding of ``sint32`` values: 0, -1, 1, -2 -> 0, 1, 2, 3 (as uint32)."""
+    v = np.asarray(values).astype(np.int32, copy=False)
+    return ((v << 1) ^ (v >> 31)).view(np.uint32)
 
 
 def unzigzag32(values: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`zigzag32`, as int64."""
-    z = np.asarray(values, dtype=np.uint64)
-    return (z >> np.uint64(1)).astype(np.int64) ^ -(z & np.uint64(1)).astype(np.int64)
+    """Inverse of :func:`zigzag32`, as int32 (the low 32 bits of each value, as protobuf)."""
+    z = np.asarray(values).astype(np.uint32, copy=False)
+    return ((z >> np.uint32(1)) ^ (np.uint32(0) - (z & np.uint32(1)))).view(np.int32)
 
 
 def encode_varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,7 +137,7 @@ def encode_varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Parameters
     ----------
-    values : ndarray of uint64
+    values : ndarray of unsigned int
         The values, any shape (flattened in C order).
 
     Returns
@@ -147,18 +147,26 @@ def encode_varints(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     nbytes : ndarray of int64
         Bytes of each value's varint, same length as ``values.ravel()``.
     """
-    v = np.asarray(values, dtype=np.uint64).ravel()
+    v = np.asarray(values).ravel()
+    if v.dtype not in (np.uint8, np.uint16, np.uint32, np.uint64):
+        v = v.astype(np.uint64)
+    if v.size == 0:
+        return np.zeros(0, np.uint8), np.zeros(0, np.int64)
+    top = int(v.max())
+    width = max(1, -(-top.bit_length() // 7))  # bytes of the longest varint
     n = np.ones(v.shape, dtype=np.int64)
-    for k in range(1, _MAX_VARINT_BYTES):
-        n += v >= np.uint64(1 << (7 * k))
-    out = np.empty(int(n.sum()), dtype=np.uint8)
-    starts = np.cumsum(n) - n
-    for k in range(int(n.max()) if n.size else 0):
-        sel = n > k
-        byte = (v[sel] >> np.uint64(7 * k)) & np.uint64(0x7F)
-        more = (n[sel] > k + 1).astype(np.uint64) << np.uint64(7)
-        out[starts[sel] + k] = (byte | more).astype(np.uint8)
-    return out, n
+    for k in range(1, width):
+        n += v >= (1 << (7 * k))
+    # Lay every value out as `width` bytes (low 7 bits first, continuation bit where another
+    # byte follows), then keep the first n of each row: one compress over a (N, width) table.
+    table = np.empty((v.size, width), dtype=np.uint8)
+    for k in range(width):
+        byte = (v >> (7 * k)) & 0x7F if k else v & 0x7F
+        table[:, k] = byte
+        if k + 1 < width:
+            table[:, k] |= (n > k + 1).view(np.uint8) << 7
+    keep = np.arange(width)[None, :] < n[:, None]
+    return table[keep], n
 
 
 def decode_varints(data) -> np.ndarray:
@@ -182,18 +190,22 @@ def decode_varints(data) -> np.ndarray:
         return np.zeros(0, np.uint64)
     if b[-1] & 0x80:
         raise WireError("packed varints end inside a varint")
-    ends = np.flatnonzero(b < 0x80)
+    last = b < 0x80
+    ends = np.flatnonzero(last)
     starts = np.empty_like(ends)
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
     lengths = ends - starts + 1
-    if lengths.max() > _MAX_VARINT_BYTES:
+    longest = int(lengths.max())
+    if longest > _MAX_VARINT_BYTES:
         raise WireError("varint longer than 10 bytes")
-    vals = np.zeros(ends.size, dtype=np.uint64)
-    for k in range(int(lengths.max())):
-        sel = lengths > k
-        vals[sel] |= (b[starts[sel] + k] & 0x7F).astype(np.uint64) << np.uint64(7 * k)
-    return vals
+    if longest == 1:
+        return b.astype(np.uint64)
+    # Position of every byte inside its varint, then shift its 7 bits into place and sum
+    # each varint's bytes (their bits do not overlap, so a sum is an OR).
+    within = np.arange(b.size, dtype=np.int64) - np.repeat(starts, lengths)
+    part = (b & 0x7F).astype(np.uint64) << (7 * within).astype(np.uint64)
+    return np.add.reduceat(part, starts)
 
 
 # ------------------------------------------------------------------------------------

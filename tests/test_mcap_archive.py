@@ -47,7 +47,10 @@ CONFORMANCE = Path(__file__).parent / "data" / "tedas-conformance"
 COMPRESSIONS = ("zstd", "lz4", "none")
 MAGIC = b"\x89MCAP0\r\n"
 S, R = 64, 48
-NAMES = ["Z1", "Z2", "Z3", "Z4", "P1"]
+NAMES = ["Z1", "Z2", "Z3", "Z4", "P1", "T1"]
+#: T1's offset is so large that float32 values cannot give its counts back: the archive
+#: must store its counts; the other channels' counts follow from their values.
+NEEDS_COUNTS = ["T1"]
 CHUNK = 8192  # small chunks: many of them, so damage tests can hit one
 
 
@@ -57,6 +60,7 @@ def _header():
              for i, n in enumerate(NAMES[:4])]
     chans.append({"name": "P1", "unit": "deg", "scale": 0.001, "offset": 0.0, "kind": "pitch",
                   "blade": 1})
+    chans.append({"name": "T1", "unit": "K", "scale": 0.001, "offset": 100000.0})
     cal = np.zeros((6, 4))
     cal[2] = 1.0  # Fz = Z1 + Z2 + Z3 + Z4
     cal[3] = [0.12, -0.12, -0.12, 0.12]
@@ -79,7 +83,7 @@ def source(tmp_path_factory):
     """A .tdx with analytic harmonics, noise, a DAQ gap, status flags and a saturated sample."""
     rng = np.random.default_rng(7)
     psi = 2 * np.pi * np.arange(S) / S
-    amp = np.array([1000.0, 800.0, -600.0, 400.0, 300.0])
+    amp = np.array([1000.0, 800.0, -600.0, 400.0, 300.0, 5000.0])
     x = (amp * np.cos(psi)[:, None] + 0.4 * amp * np.sin(4 * psi)[:, None] + 150.0)[None]
     x = x + rng.normal(0.0, 20.0, (R, S, len(NAMES)))
     counts = np.round(x).astype(np.int16)
@@ -254,11 +258,18 @@ def test_revolution_messages_decode_with_google_protobuf(archives, source, comp)
         np.testing.assert_array_equal(np.array(m.azimuth_deg, np.float32),
                                       (360.0 * np.arange(S) / S).astype(np.float32))
         assert [c.name for c in m.channels] == NAMES
-        assert [c.unit for c in m.channels] == ["N"] * 4 + ["deg"]
+        assert [c.unit for c in m.channels] == ["N"] * 4 + ["deg", "K"]
         for i, ch in enumerate(m.channels):
-            np.testing.assert_array_equal(np.array(ch.counts), src.counts([r])[0, :, i])
-            np.testing.assert_array_equal(np.array(ch.values, np.float32),
-                                          phys[r, :, i].astype(np.float32))
+            values = np.array(ch.values, np.float32)
+            np.testing.assert_array_equal(values, phys[r, :, i].astype(np.float32))
+            want = src.counts([r])[0, :, i]
+            if ch.name in NEEDS_COUNTS:
+                np.testing.assert_array_equal(np.array(ch.counts), want)
+            else:
+                # No counts stored: they follow from the values and the header's calibration.
+                assert len(ch.counts) == 0
+                sc, off = src.channels[i].scale, src.channels[i].offset
+                np.testing.assert_array_equal(np.rint((values.astype(float) - off) / sc), want)
 
 
 def test_harmonic_messages_are_flat_json_matching_the_block_analysis(archives, source):
