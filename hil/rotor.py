@@ -1,7 +1,7 @@
 """Blade element rotor with rigid flapping blades: periodic hub loads by harmonic balance.
 
 Each blade is rigid, flaps about an equivalent hinge at ``e`` with a root spring
-``K_beta`` (the hingeless-rotor model of Johnson, *Helicopter Theory*, sec. 9.2; Bramwell,
+``K_beta`` (the hingeless-rotor model of Johnson, *Helicopter Theory*, ch. 9; Bramwell,
 *Helicopter Dynamics*, ch. 5), and carries quasi-steady linear aerodynamics (blade
 element theory, Johnson ch. 5 / Leishman, *Principles of Helicopter Aerodynamics*, ch. 3).
 The periodic flap response is found by collocation on ``n_psi`` azimuth points with
@@ -53,7 +53,7 @@ class RotorParameters:
     root_cutout : float
         Start of the lifting span, fraction of R.
     tip_loss : float
-        Prandtl tip-loss factor B: lift acts on r/R <= B (Johnson eq. 2-?).
+        Prandtl tip-loss factor B: lift acts on r/R <= B (Johnson ch. 2).
     twist_deg : float
         Linear twist theta_tw, deg per R (pitch at r is theta_75 + theta_tw (r/R - 0.75)).
     lift_slope : float
@@ -234,7 +234,7 @@ class RotorModel:
         gam = rotor.lock_number
         self.gamma = gam
         g = 0.5 * gam
-        # Flap equation  beta'' + c1 beta' + c0 beta = f  (Johnson eq. 5-?? with spring):
+        # Flap equation  beta'' + c1 beta' + c0 beta = f  (Johnson ch. 5 and 9, with spring):
         c1 = g * (self.abs_ut * self.re[None, :] ** 2) @ self.w
         c0 = rotor.flap_frequency ** 2 + g * mu * np.cos(self.psi) * (
             (self.abs_ut * self.re[None, :]) @ self.w)
@@ -279,8 +279,8 @@ class RotorModel:
     def inflow(self, lam0) -> np.ndarray:
         """Inflow ratio lambda(psi, r) for a mean induced inflow lam0, shape (N, Nr).
 
-        Drees: lambda_i = lambda_0 (1 + kx r cos psi + ky r sin psi) (Johnson eq. 4-??,
-        Leishman eq. 3.164), kx = 4/3 (1 - cos chi - 1.8 mu^2)/sin chi, ky = -2 mu,
+        Drees: lambda_i = lambda_0 (1 + kx r cos psi + ky r sin psi) (Johnson ch. 4,
+        Leishman ch. 3), kx = 4/3 (1 - cos chi - 1.8 mu^2)/sin chi, ky = -2 mu,
         tan chi = mu / lambda. In hover kx = ky = 0 (uniform inflow).
         """
         mu = self.mu
@@ -360,7 +360,7 @@ class RotorModel:
         return self.hub_time(u, lam0)[2].mean()
 
     def inflow_residual(self, u, lam0):
-        """g = lambda_0 - C_T / (2 sqrt(mu^2 + lambda^2)) (momentum theory, Johnson eq. 4-?)."""
+        """g = lambda_0 - C_T / (2 sqrt(mu^2 + lambda^2)) (momentum theory, Johnson ch. 4)."""
         ct = self.thrust(u, lam0) / (self.rotor.air_density * self.disc_area * self.tip_speed ** 2)
         lam = self.inflow_fs + lam0
         return lam0 - ct / (2.0 * np.sqrt(self.mu ** 2 + lam ** 2))

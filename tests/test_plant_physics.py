@@ -18,7 +18,7 @@ LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 
 
 def closed_form_hover_thrust(rp: RotorParameters, theta75_deg: float) -> float:
-    """Blade element momentum theory, uniform inflow, linear twist (Johnson eq. 2-?).
+    """Blade element momentum theory, uniform inflow, linear twist (Johnson ch. 2).
 
     C_T = (sigma a / 2) int_{r0}^{B} (theta(r) r^2 - lambda r) dr, lambda = sqrt(C_T / 2),
     theta(r) = theta_75 + theta_tw (r - 0.75); solved as a quadratic in lambda.
