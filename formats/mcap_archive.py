@@ -156,7 +156,10 @@ def _signals_for_harmonics(rec: Recording) -> tuple[list[str], list]:
     """Channel names, then hub loads from the calibration (if any) not named like a channel."""
     names = rec.channel_names
     loads = []
-    cal = rec.calibration
+    try:
+        cal = rec.calibration
+    except FormatError:
+        cal = None  # a broken calibration is archived as written, without hub loads
     if cal is not None:
         loads = [(l, i) for i, l in enumerate(cal[0]) if l not in names]
     return names, loads

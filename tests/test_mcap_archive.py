@@ -519,6 +519,22 @@ def test_missing_file_and_bad_options(tmp_path, source):
     assert not list(tmp_path.glob("*.part")) and not (tmp_path / "o.mcap").exists()
 
 
+def test_broken_calibration_is_archived_without_hub_loads(tmp_path):
+    from mcap.reader import make_reader
+
+    hdr = _header()
+    hdr["balance"]["calibration"] = [[1.0, 2.0]]  # wrong shape: hub loads impossible
+    src = tmp_path / "cal.tdx"
+    write_tdx(src, hdr, np.zeros((3, S, len(NAMES)), np.int16))
+    out = tmp_path / "cal.mcap"
+    write_mcap(src, out, harmonics=(0, 1))
+    assert read_mcap(out).header == hdr
+    with open(out, "rb") as f:
+        doc = json.loads(next(make_reader(f, validate_crcs=True).iter_messages(
+            topics=[TOPIC_HARMONICS]))[2].data)
+    assert "Z1_1c" in doc and not any(k.startswith("Fz") for k in doc)
+
+
 # ------------------------------------------------------------------------------------
 # protobuf wire helpers
 # ------------------------------------------------------------------------------------
