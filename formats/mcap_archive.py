@@ -572,6 +572,17 @@ class _Walk:
         self.footer = False
         self.data_crc_ok: bool | None = None
         self.summary_crc_ok: bool | None = None
+        self._damage_end = -1
+
+    def damage(self, start: int, stop: int) -> None:
+        """Count the bytes start..stop as lost; a region that continues the last one
+        (a damaged chunk whose wrong length led into garbage) is the same damage."""
+        if start != self._damage_end:
+            self.damaged_records += 1
+            self.lost_regions += 1
+            self.damage_sites.append(len(self.messages))
+        self.lost_bytes += stop - start
+        self._damage_end = stop
 
 
 def _parse(cls, body):
@@ -649,10 +660,7 @@ def _walk(mm, size: int, path: str) -> _Walk:
                 wk.truncated, wk.truncated_bytes = True, size - pos
                 break
             stop = size if resume is None else resume
-            wk.damaged_records += 1
-            wk.lost_regions += 1
-            wk.lost_bytes += stop - pos
-            wk.damage_sites.append(len(wk.messages))
+            wk.damage(pos, stop)
             if resume is None:
                 wk.truncated = True  # no footer was reached
                 break
@@ -662,10 +670,7 @@ def _walk(mm, size: int, path: str) -> _Walk:
         if op == _OP_CHUNK:
             records = _chunk_records(mm, pos, length)
             if records is None:
-                wk.damaged_records += 1
-                wk.lost_regions += 1
-                wk.lost_bytes += end - pos
-                wk.damage_sites.append(len(wk.messages))
+                wk.damage(pos, end)
             else:
                 wk.messages.extend(r for r in records if isinstance(r, Message))
                 wk.channels.extend(r for r in records if isinstance(r, Channel))
@@ -818,12 +823,18 @@ def read_mcap(path) -> Recording:
         raise FormatError(f"no {META_HEADER!r} metadata ({why})", path, fault="no_header")
     header = _unsigned(META_HEADER, wk.metadata[META_HEADER], path)
     validate_header(header, path)
-    layout = {}
-    if META_ARCHIVE in wk.metadata:
-        layout = _unsigned(META_ARCHIVE, wk.metadata[META_ARCHIVE], path)
-    source_damage = {}
-    if META_DAMAGE in wk.metadata:
-        source_damage = _unsigned(META_DAMAGE, wk.metadata[META_DAMAGE], path)
+    # Layout and source damage only refine the reading: if damaged, count it and go on.
+    bad_optional = 0
+    optional = {}
+    for name in (META_ARCHIVE, META_DAMAGE):
+        if name in wk.metadata:
+            try:
+                value = _unsigned(name, wk.metadata[name], path)
+            except FormatError:
+                value, bad_optional = None, bad_optional + 1
+            optional[name] = value if isinstance(value, dict) else {}
+    layout = optional.get(META_ARCHIVE, {})
+    source_damage = optional.get(META_DAMAGE, {})
 
     S = int(header["samples_per_rev"])
     channels = _parse_channels(header)
@@ -854,8 +865,8 @@ def read_mcap(path) -> Recording:
                 archive_lost += max(int(rev_index[k]) - int(rev_index[k - 1]) - 1, 1)
             else:
                 archive_lost += 1
-    damaged = wk.damaged_records + wk.bad_metadata
-    if wk.data_crc_ok is False and not wk.damage_sites:
+    damaged = wk.damaged_records + wk.bad_metadata + bad_optional
+    if wk.data_crc_ok is False and not (wk.damage_sites or wk.bad_metadata or bad_optional):
         damaged += 1  # a record outside the chunks (e.g. a message index) was damaged
     if wk.summary_crc_ok is False:
         damaged += 1

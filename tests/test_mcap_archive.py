@@ -152,7 +152,7 @@ def _rev_index_of(data: bytes) -> int:
 
 def _assert_same_revolutions(rec, src, positions=None):
     """rec holds the source's revolutions at ``positions`` (all by default), bit for bit."""
-    pos = np.arange(src.n_revolutions) if positions is None else np.asarray(positions)
+    pos = np.arange(src.n_revolutions) if positions is None else np.asarray(positions, np.int64)
     assert rec.n_revolutions == len(pos)
     np.testing.assert_array_equal(rec.rev_index, src.rev_index[pos])
     np.testing.assert_array_equal(rec.t_pulse_ns, src.t_pulse_ns[pos])
@@ -441,6 +441,42 @@ def test_truncated_archive_gives_every_complete_chunk_before_the_cut(archives, s
         assert rec.damage.truncated, cut
         assert rec.damage.lost_revolutions == R - len(pos), cut
         assert rec.damage.damaged_blocks == 0, cut
+
+
+@pytest.mark.parametrize("comp", ["zstd", "none"])
+def test_random_damage_never_returns_wrong_data(archives, source, tmp_path, comp):
+    """Any flipped byte or cut: FormatError, or only true revolutions and an honest report."""
+    path = archives[comp][0]
+    src = read_tdx(source)
+    by_index = {ri: i for i, ri in enumerate(src.rev_index.tolist())}
+    data = path.read_bytes()
+    rng = np.random.default_rng(11)
+    bad = tmp_path / "fuzz.mcap"
+    outcomes = {"refused": 0, "intact": 0, "damaged": 0}
+    for trial in range(160):
+        if trial < 130:
+            b = bytearray(data)
+            at = int(rng.integers(8, len(data)))
+            b[at] ^= 1 << int(rng.integers(0, 8))
+        else:
+            b = data[:int(rng.integers(8, len(data)))]
+        bad.write_bytes(bytes(b))
+        try:
+            rec = read_mcap(bad)
+        except FormatError as exc:
+            assert "\n" not in str(exc)
+            outcomes["refused"] += 1
+            continue
+        pos = [by_index[ri] for ri in rec.rev_index.tolist()]
+        _assert_same_revolutions(rec, src, pos)
+        missing = R - rec.n_revolutions
+        assert rec.damage.lost_revolutions == missing
+        if rec.damage.damaged_blocks == 0 and not rec.damage.truncated:
+            assert missing == 0
+            outcomes["intact"] += 1  # the flip hit a field no reader depends on
+        else:
+            outcomes["damaged"] += 1
+    assert outcomes["damaged"] > 100
 
 
 def test_damaged_header_metadata_is_refused(archives, tmp_path):
