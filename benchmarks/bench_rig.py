@@ -4,7 +4,7 @@ Runs the emulator as ``hhcctl rig serve`` in its own process on 127.0.0.1 (so th
 has its own interpreter lock, as a real rig has its own computer), and measures:
 
 1. push round trip (send set-controls, rig validates, applies and logs, ack) over
-   1000 pushes: p50, p99, max; baseline in the same run: a bare UDP echo round trip
+   1000 pushes, one per ms (below the rig's rate limit): p50, p99, max; baseline in the same run: a bare UDP echo round trip
    between two processes, and the codec's encode+decode time;
 2. the per-revolution stream at real time (17.5 rev/s) for 60 s: summaries received,
    lost, revolution gaps;
@@ -107,8 +107,15 @@ def bench_push(key_path, work, n: int) -> dict:
             for i in range(50):  # warm up
                 c.set_controls("tracking", [0.0, 0.0, 0.0, 0.0])
             attempts0 = c.attempts
+            nxt = time.perf_counter()
             for i in range(n):
                 g = [0.2 * np.sin(0.01 * i), 0.1, -0.1 * np.cos(0.02 * i), 0.0]
+                # One push per ms: under the rig's per-link rate limit (2000/s), which
+                # would otherwise answer "rate" and make the client back off.
+                nxt += 1e-3
+                pause = nxt - time.perf_counter()
+                if pause > 0:
+                    time.sleep(pause)  # sleep, not spin: the rig needs the cores
                 t = time.perf_counter()
                 c.set_controls("tracking", g)
                 rtt[i] = time.perf_counter() - t

@@ -338,6 +338,9 @@ class Rig:
         self.rev_index = -1
         self.plant_time_ns = 0
         self._period_ns = int(round(1e9 / self._nominal_hz()))
+        self.plant_busy = False
+        self._pending_ops: list = []
+        self._plant_settled = bool(plant.settled)
         self._setup_summary()
 
     # ------------------------------------------------------------------ set-up
@@ -502,7 +505,7 @@ class Rig:
             # The compensation is a feed-forward switch in the control software, not an
             # actuator: it changes at once.
             self.applied["thrust_compensation"] = comp
-            self.plant.set_controls(copy.deepcopy(self.applied))
+            self._plant_call("set_controls", copy.deepcopy(self.applied))
         self._commands[cid] = fingerprint
         if len(self._commands) > _MAX_COMMAND_IDS:
             self._commands.popitem(last=False)
@@ -590,7 +593,7 @@ class Rig:
     # ------------------------------------------------------------------ plant
     def stop(self) -> None:
         """All dynamic inputs to zero at once (the STOP command); aborts a recording."""
-        self.plant.stop()
+        self._plant_call("stop")
         zero = np.zeros(self.n_blades + 2 * len(HHC_HARMONICS))
         self.applied = _with_dynamic(self.applied, zero)
         self.target = _with_dynamic(self.target, zero)
@@ -611,7 +614,7 @@ class Rig:
         # Along the straight line, so every component arrives at the same time.
         new = t if m <= step else a + d * (step / m)
         self.applied = _with_dynamic(self.applied, new)
-        self.plant.set_controls(copy.deepcopy(self.applied))
+        self._plant_call("set_controls", copy.deepcopy(self.applied))
 
     @property
     def ramping(self) -> bool:
@@ -637,23 +640,51 @@ class Rig:
         """
         out = []
         for _ in range(n_revs):
-            now = self._clock()
-            if self.watchdog_armed and now - self._last_hb > self.limits.watchdog_s * 1e9:
-                self.watchdog_armed = False
-                self.watchdog_trips += 1
-                self.target = _with_dynamic(self.target, np.zeros(self.n_blades + 2 * len(HHC_HARMONICS)))
-                self._abort("watchdog")
-            self._slew(self._period_ns * 1e-9)
-            revs = self.plant.run(1)
-            period = int(np.asarray(revs.period_ns).reshape(-1)[-1])
-            self._period_ns = period if period > 0 else self._period_ns
-            self.revolutions += 1
-            self.rev_index = int(np.asarray(revs.rev_index).reshape(-1)[-1])
-            self.plant_time_ns += self._period_ns
-            self._progress_recording(revs)
-            if self._subs:
-                out.extend(self._stream(revs, now))
+            self.begin_step()
+            out.extend(self.finish_step(self.plant.run(1)))
         return out
+
+    def begin_step(self) -> None:
+        """First half of :meth:`step`: watchdog and slew; then the plant may run.
+
+        Between :meth:`begin_step` and :meth:`finish_step` the plant belongs to
+        whoever runs it (the server's plant thread): datagrams are still served, and
+        plant calls they cause (stop, a thrust-compensation switch) are queued and
+        made by :meth:`finish_step`, at most one revolution later.
+        """
+        now = self._clock()
+        self._step_now = now
+        if self.watchdog_armed and now - self._last_hb > self.limits.watchdog_s * 1e9:
+            self.watchdog_armed = False
+            self.watchdog_trips += 1
+            self.target = _with_dynamic(self.target, np.zeros(self.n_blades + 2 * len(HHC_HARMONICS)))
+            self._abort("watchdog")
+        self._slew(self._period_ns * 1e-9)
+        self.plant_busy = True
+
+    def finish_step(self, revs) -> list[tuple[object, bytes]]:
+        """Second half of :meth:`step`: book-keeping for the revolution just run."""
+        self.plant_busy = False
+        self._plant_settled = bool(self.plant.settled)
+        ops, self._pending_ops = self._pending_ops, []
+        for name, args in ops:
+            self._plant_call(name, *args)
+        period = int(np.asarray(revs.period_ns).reshape(-1)[-1])
+        self._period_ns = period if period > 0 else self._period_ns
+        self.revolutions += 1
+        self.rev_index = int(np.asarray(revs.rev_index).reshape(-1)[-1])
+        self.plant_time_ns += self._period_ns
+        self._progress_recording(revs)
+        if self._subs:
+            return self._stream(revs, getattr(self, "_step_now", self._clock()))
+        return []
+
+    def _plant_call(self, name: str, *args) -> None:
+        self._plant_settled = False
+        if self.plant_busy:
+            self._pending_ops.append((name, args))
+        else:
+            getattr(self.plant, name)(*args)
 
     def _summary(self, revs) -> dict:
         counts = np.asarray(revs.counts)[-1]
@@ -663,7 +694,7 @@ class Rig:
                 "period_ns": self._period_ns, "status": int(np.asarray(revs.status).reshape(-1)[-1]),
                 "signals": self._z_names, "n_blades": self.n_blades,
                 "h1": np.round(coef[:2].T, 4).tolist(), "hN": np.round(coef[2:].T, 4).tolist(),
-                "settled": bool(self.plant.settled) and not self.ramping}
+                "settled": self._plant_settled and not self.ramping}
 
     def _stream(self, revs, now: int) -> list[tuple[object, bytes]]:
         self._expire_subs(now)
@@ -680,7 +711,7 @@ class Rig:
         if rec is None:
             return
         if rec.state == "settling":
-            if not self.ramping and self.plant.settled:
+            if not self.ramping and self._plant_settled:
                 rec.state = "recording"
                 return  # start with the next revolution, fully under the settled controls
             rec.waited += 1
@@ -737,7 +768,7 @@ class Rig:
             "refused": {reason: n}}``, ``watchdog``, ``recording``, ``limits``, ...
         """
         return {"controls": copy.deepcopy(self.applied), "target": copy.deepcopy(self.target),
-                "ramping": self.ramping, "settled": bool(self.plant.settled) and not self.ramping,
+                "ramping": self.ramping, "settled": self._plant_settled and not self.ramping,
                 "counters": {"accepted": dict(self.accepted), "refused": dict(self.refused)},
                 "commands_applied": self.commands_applied, "last_command_id": self.last_command_id,
                 "watchdog": {"armed": self.watchdog_armed, "timeout_s": self.limits.watchdog_s,

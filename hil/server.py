@@ -1,10 +1,11 @@
 """The META rig emulator on UDP: sockets, pacing and logs around :class:`hhcctl.hil.rig.Rig`.
 
-One thread does everything, in this order, forever: drain and serve every pending
-datagram, then run the next plant revolution when it is due (at the rotor's own period
-divided by ``speed``) and send its summary to the subscribers. Serving datagrams first
-keeps the command round trip short even while the plant runs; a single thread means the
-rig state needs no locks.
+One thread owns the rig state and does, forever: drain and serve every pending datagram;
+start the next plant revolution when it is due (at the rotor's own period divided by
+``speed``); when it is done, finish its book-keeping and send its summary to the
+subscribers. The revolution itself is computed by a worker thread that touches only the
+plant, so a command is served while the plant computes (a revolution under new controls
+costs the plant a few ms); the rig state needs no locks because only one thread owns it.
 
 Every accepted and refused datagram is logged on the ``hhcctl.hil.server`` logger.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import select
 import socket
 import threading
@@ -105,44 +107,89 @@ class RigServer:
                 self._send(addr, h.reply)
         return n
 
+    def _plant_worker(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            try:
+                self._result = self.rig.plant.run(1)
+            except BaseException as exc:  # handed to the serving thread, which raises it
+                self._result = exc
+            self._wake_w.send(b"x")
+
     def serve(self, duration_s: float | None = None) -> None:
         """Serve until :meth:`stop` is called (or ``duration_s`` of wall time passes).
+
+        The plant's revolution runs in a worker thread between
+        :meth:`Rig.begin_step` and :meth:`Rig.finish_step`, so datagrams are served
+        while it computes.
 
         Parameters
         ----------
         duration_s : float, optional
         """
+        self._jobs: queue.Queue = queue.Queue()
+        self._result = None
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        worker = threading.Thread(target=self._plant_worker, name="hhcctl-plant", daemon=True)
+        worker.start()
         start = time.monotonic()
-        self._t0 = start
         next_due = start
         end = None if duration_s is None else start + duration_s
         revs0 = self.revolutions
-        while not self._stop.is_set():
-            self._drain()
-            now = time.monotonic()
-            if end is not None and now >= end:
-                break
-            if now >= next_due:
-                for addr, data in self.rig.step(1):
-                    self._send(addr, data)
-                self.revolutions += 1
-                next_due += self.rig._period_ns * 1e-9 / self.speed
-                if now - next_due > 0.5:
-                    next_due = now  # cannot keep the pace; do not try to catch up in a burst
-                if self.revolutions % 64 == 0:
-                    elapsed = max(time.monotonic() - start, 1e-9)
-                    plant_s = (self.revolutions - revs0) * self.rig._period_ns * 1e-9
-                    self.rig.info["speed_actual"] = round(plant_s / elapsed, 3)
-                continue
-            wait = min(next_due - now, 0.05)
-            if end is not None:
-                wait = min(wait, max(end - now, 0.0))
-            try:
-                select.select([self.sock], [], [], max(wait, 0.0))
-            except (OSError, ValueError):
-                if self._stop.is_set():
+        busy = False
+        try:
+            while not self._stop.is_set():
+                self._drain()
+                now = time.monotonic()
+                if end is not None and now >= end:
                     break
-                raise
+                if busy and self._result is not None:
+                    try:
+                        self._wake_r.recv(64)
+                    except BlockingIOError:
+                        pass
+                    revs, self._result, busy = self._result, None, False
+                    if isinstance(revs, BaseException):
+                        raise revs
+                    for addr, data in self.rig.finish_step(revs):
+                        self._send(addr, data)
+                    self.revolutions += 1
+                    next_due += self.rig._period_ns * 1e-9 / self.speed
+                    if now - next_due > 0.5:
+                        next_due = now  # cannot keep the pace; do not try to catch up in a burst
+                    if self.revolutions % 64 == 0:
+                        elapsed = max(time.monotonic() - start, 1e-9)
+                        plant_s = (self.revolutions - revs0) * self.rig._period_ns * 1e-9
+                        self.rig.info["speed_actual"] = round(plant_s / elapsed, 3)
+                    continue
+                if not busy and now >= next_due:
+                    self.rig.begin_step()
+                    busy = True
+                    self._jobs.put(1)
+                    continue
+                wait = 0.05 if busy else min(next_due - now, 0.05)
+                if end is not None:
+                    wait = min(wait, max(end - now, 0.0))
+                try:
+                    select.select([self.sock, self._wake_r], [], [], max(wait, 0.0))
+                except (OSError, ValueError):
+                    if self._stop.is_set():
+                        break
+                    raise
+        finally:
+            if busy:  # let the revolution in flight finish before the plant is left alone
+                worker_join_deadline = time.monotonic() + 5
+                while self._result is None and time.monotonic() < worker_join_deadline:
+                    time.sleep(0.001)
+                if self._result is not None and not isinstance(self._result, BaseException):
+                    self.rig.finish_step(self._result)
+            self._jobs.put(None)
+            worker.join(5)
+            self._wake_r.close()
+            self._wake_w.close()
 
 
 def make_rig(scenario, key, *, limits=None, export_dir=None, seed=None, plant=None) -> Rig:

@@ -16,8 +16,6 @@ import time
 
 import pytest
 from click.testing import CliRunner
-from rig_fakes import FakePlant
-
 from hhcctl.cli import cli
 from hhcctl.hil import protocol as P
 from hhcctl.hil.client import (Journal, RigClient, RigRefused, RigTimeout, load_proposal, push,
@@ -28,11 +26,9 @@ from hhcctl.hil.server import start_in_thread
 
 
 def _plant():
-    """The real plant once it is in the tree; the fake one with its interface until then."""
-    try:
-        from hhcctl.hil.plant import RotorPlant, load_scenario
-    except ImportError:
-        return FakePlant()
+    """The real plant: these tests run the emulator end to end."""
+    from hhcctl.hil.plant import RotorPlant, load_scenario
+
     return RotorPlant(load_scenario("paper-hover-tracking"), seed=1)
 
 
@@ -426,7 +422,6 @@ def test_proposal_written_by_the_controller_loads_here(tmp_path):
 
 
 def test_serve_command_in_its_own_process(tmp_path, keyfile):
-    pytest.importorskip("hhcctl.hil.plant")
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
