@@ -591,8 +591,13 @@ def _parse(cls, body):
     return cls.read(ReadDataStream(BytesIO(body)))
 
 
+class _MissingCodec(Exception):
+    """A chunk's compression library is not installed."""
+
+
 def _chunk_records(mm, pos: int, length: int):
     """The records of the chunk at ``pos`` if it parses and passes its CRC, else None."""
+    from mcap.exceptions import UnsupportedCompressionError
     from mcap.records import Chunk
     from mcap.stream_reader import breakup_chunk
 
@@ -604,6 +609,9 @@ def _chunk_records(mm, pos: int, length: int):
         if chunk.compression not in ("", "zstd", "lz4"):
             return None
         return breakup_chunk(chunk, validate_crc=True)
+    except UnsupportedCompressionError as exc:
+        # Not damage: this installation cannot decompress the archive at all.
+        raise _MissingCodec(str(exc)) from None
     except Exception:  # noqa: BLE001 - corrupt bytes raise anything: zstd, lz4, struct, CRC
         return None
 
@@ -811,7 +819,11 @@ def read_mcap(path) -> Recording:
             raise FormatError(f"not an MCAP file (magic {magic!r}, expected {MAGIC!r})", path,
                               fault="magic")
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-            wk = _walk(mm, size, path)
+            try:
+                wk = _walk(mm, size, path)
+            except _MissingCodec as exc:
+                raise InputError(f"cannot read the archive's chunks: {exc} (pip install "
+                                 "lz4 / zstandard)", path) from None
 
     if META_HEADER not in wk.metadata:
         if wk.bad_metadata:

@@ -545,6 +545,15 @@ def test_foreign_mcap_without_header_metadata_is_refused(tmp_path):
     assert "\n" not in msg and "no 'tedas_header' metadata" in msg and "not an hhcctl" in msg
 
 
+def test_missing_codec_is_an_input_error_not_damage(archives, monkeypatch):
+    import mcap.stream_reader
+
+    monkeypatch.setattr(mcap.stream_reader, "lz4", None)
+    with pytest.raises(InputError, match="lz4") as exc:
+        read_mcap(archives["lz4"][0])
+    assert not isinstance(exc.value, FormatError)
+
+
 def test_missing_file_and_bad_options(tmp_path, source):
     with pytest.raises(InputError, match="no such file"):
         read_mcap(tmp_path / "nope.mcap")
