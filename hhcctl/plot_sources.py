@@ -1,0 +1,381 @@
+"""From files to plot data: recordings, analysis documents, T files and work folders.
+
+:func:`draw` is what ``hhcctl plot KIND INPUT... -o FILE`` calls: it reads the inputs
+(one loop work folder, or recordings / analysis JSON files, or a T file), picks the
+numbers each plot kind needs and hands them to :mod:`hhcctl.plots`. :func:`draw_all`
+draws every kind a work folder has data for, as the loop and the report need them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from hhcctl.errors import FormatError, InputError
+from hhcctl.harmonic_sets import HarmonicSet, load_harmonics, z_signals
+from hhcctl.workfolder import PHASES, WorkFolder, is_workfolder, read_workfolder
+
+__all__ = ["draw", "draw_all", "plot_data", "read_tmatrix_doc", "KIND_NAMES", "ALL_FILES"]
+
+KIND_NAMES = ("imbalance", "progression", "harmonics", "tmatrix", "clock")
+#: Files :func:`draw_all` writes, by kind.
+ALL_FILES = {k: f"{k}.png" for k in KIND_NAMES}
+
+
+# ------------------------------------------------------------------------------------
+# inputs
+# ------------------------------------------------------------------------------------
+def _sets(inputs, harmonic: int, signals=None, hub: bool = False) -> list[HarmonicSet]:
+    out = []
+    for p in inputs:
+        out.extend(load_harmonics(p, harmonics=sorted({1, harmonic}), signals=signals, hub=hub))
+    return out
+
+
+def _pick(hs: HarmonicSet, signals, harmonic: int, default_z: bool = True) -> list[str]:
+    """Signals to draw: the asked ones, else the Z transducers, else every signal."""
+    if signals:
+        for sg in signals:
+            hs.cs(sg, harmonic)  # raises a clear error for a missing one
+        return list(signals)
+    zs = [z for z in z_signals(hs.signals) if hs.has(z, harmonic)] if default_z else []
+    if zs:
+        return zs
+    sigs = [sg for sg in hs.signals if hs.has(sg, harmonic)]
+    if not sigs:
+        raise InputError(f"nothing was analysed at {harmonic}/rev", hs.file)
+    return sigs
+
+
+def _unit(hs: HarmonicSet, sigs) -> str:
+    units = {hs.units.get(sg, "") for sg in sigs}
+    return units.pop() if len(units) == 1 else "mixed units"
+
+
+def _journal_phases(paths) -> list[str] | None:
+    """Phases of recordings (or their analysis files) looked up in a work folder's journal."""
+    found = []
+    folders: dict = {}
+    for p in paths:
+        rp = Path(p).resolve()
+        phase = None
+        for cand in (rp.parent.parent, rp.parent):
+            if not is_workfolder(cand):
+                continue
+            wf = folders.get(cand) or folders.setdefault(cand, read_workfolder(cand))
+            for dp in wf.points:
+                if any(x and Path(x).resolve() == rp for x in (dp.recording, dp.analysis)):
+                    phase = dp.phase
+                    break
+            if phase:
+                break
+        found.append(phase or "point")
+    return found if any(f != "point" for f in found) else None
+
+
+def _parse_phases(text, n: int) -> list[str]:
+    names = {"b": "baseline", "baseline": "baseline", "i": "ident", "ident": "ident",
+             "s": "step", "step": "step", "p": "point", "point": "point"}
+    items = [t.strip().lower() for t in str(text).split(",") if t.strip()]
+    try:
+        out = [names[t] for t in items]
+    except KeyError as exc:
+        raise InputError(f"--phases: unknown phase {exc.args[0]!r} (use baseline, ident, step "
+                         "or point, or b, i, s, p)") from None
+    if len(out) != n:
+        raise InputError(f"--phases lists {len(out)} phases for {n} data points")
+    return out
+
+
+def read_tmatrix_doc(path) -> dict:
+    """Rows, columns, T, standard errors and quality from a T file, read defensively.
+
+    Accepts the project's T files (docs/tmatrix.md: ``format: hhcctl-tmatrix``, checked by
+    :class:`hhcctl.pipelines.tmatrix.TMatrix`) and bare documents ``{"rows", "columns",
+    "T", "std_err" | "std_error"}``. Standard errors come from ``std_error`` or, failing
+    that, from the covariance (``se[i, j] = sqrt(noise_var[i] * P[j, j])`` over the
+    populated columns).
+
+    Returns
+    -------
+    dict
+        ``rows, columns, T (ndarray), std_err (ndarray or None), populated (list of bool),
+        quality (dict), mode (str or None), unit (str)``.
+
+    Raises
+    ------
+    InputError, FormatError
+        Missing file, not JSON, no T or a T of the wrong shape.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("no such file" if not p.exists() else "not a T-matrix file", str(p))
+    try:
+        doc = json.loads(p.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FormatError(f"not JSON: {exc}", str(p), "json") from None
+    if not isinstance(doc, dict):
+        raise FormatError("not a T-matrix file (not a JSON object)", str(p), "schema")
+    if doc.get("T") is None:
+        raise FormatError("not a T-matrix file (no T)", str(p), "schema")
+    if doc.get("format") == "hhcctl-tmatrix":
+        from hhcctl.pipelines.tmatrix import TMatrix
+
+        tm = TMatrix.from_json(doc, str(p))
+        T, se, pop = tm.T, tm.std_error, list(tm.populated)
+        rows, cols, quality, mode = tm.rows, tm.columns, tm.quality, tm.mode
+        if se is None and tm.P is not None and tm.noise_var is not None:
+            d = np.sqrt(np.clip(np.diag(np.atleast_2d(tm.P)), 0, None))
+            se = np.full(T.shape, np.nan)
+            if d.size == int(np.sum(pop)):
+                se[:, np.asarray(pop, bool)] = np.sqrt(np.clip(tm.noise_var, 0, None))[:, None] * d
+        units = tm.units.get("rows") if isinstance(tm.units, dict) else None
+    else:
+        try:
+            T = np.array([[np.nan if v is None else float(v) for v in row] for row in doc["T"]],
+                         dtype=float)
+            rows = [str(r) for r in doc.get("rows") or [f"row {i + 1}" for i in range(T.shape[0])]]
+            cols = [str(c) for c in doc.get("columns") or [f"col {j + 1}" for j in range(T.shape[1])]]
+            raw_se = doc.get("std_err", doc.get("std_error"))
+            se = None if raw_se is None else np.array(
+                [[np.nan if v is None else float(v) for v in row] for row in raw_se], dtype=float)
+        except (TypeError, ValueError, IndexError) as exc:
+            raise FormatError(f"T is not a numeric matrix ({exc})", str(p), "schema") from None
+        if T.ndim != 2 or T.shape != (len(rows), len(cols)):
+            raise FormatError(f"T is {T.shape}, not rows x columns ({len(rows)} x {len(cols)})",
+                              str(p), "schema")
+        if se is not None and se.shape != T.shape:
+            raise FormatError(f"std_err is {se.shape}, T is {T.shape}", str(p), "schema")
+        pop = doc.get("populated") or list(np.isfinite(T).any(axis=0))
+        quality, mode, units = doc.get("quality") or {}, doc.get("mode"), None
+    unit = "N/deg"
+    if isinstance(units, dict) and units:
+        us = {str(u) for u in units.values()}
+        unit = f"{us.pop()}/deg" if len(us) == 1 else "load unit/deg"
+    return {"rows": list(rows), "columns": list(cols), "T": T, "std_err": se,
+            "populated": [bool(x) for x in pop], "quality": dict(quality), "mode": mode,
+            "unit": unit, "path": str(p)}
+
+
+# ------------------------------------------------------------------------------------
+# per kind: the plot function's arguments
+# ------------------------------------------------------------------------------------
+def _wf_signals(wf: WorkFolder, signals):
+    return list(signals) if signals else (wf.signals or None)
+
+
+def _imbalance(inputs, wf, harmonic, signals, hub, phases):
+    harmonic = 1 if harmonic is None else harmonic
+    if wf is not None:
+        pts = []
+        for p in (wf.baseline, wf.final):
+            if p is not None and all(p is not q for q in pts):
+                pts.append(p)
+        if not pts:
+            raise InputError("the work folder has no recording yet", wf.path)
+        sets = [wf.harmonics_of(p, harmonic, signals) for p in pts]
+    else:
+        sets = _sets(inputs, harmonic, signals)
+    sigs = _pick(sets[0], signals, harmonic)
+    c = np.array([[hs.cs(sg, harmonic)[0] for sg in sigs] for hs in sets])
+    s = np.array([[hs.cs(sg, harmonic)[1] for sg in sigs] for hs in sets])
+    az = [sets[0].azimuth(sg) for sg in sigs]
+    return dict(signals=sigs, c=c, s=s, azimuth_deg=az, series=[hs.label for hs in sets],
+                harmonic=harmonic, unit=_unit(sets[0], sigs))
+
+
+def _predicted_mean(wf: WorkFolder, step: int, sigs) -> float:
+    doc = wf.read_json(wf.proposals.get(step))
+    amps = ((doc or {}).get("predicted") or {}).get("amplitudes") or {}
+    vals = [amps.get(sg) for sg in sigs]
+    if vals and all(isinstance(v, (int, float)) for v in vals):
+        return float(np.mean(vals))
+    return float("nan")
+
+
+def _progression(inputs, wf, harmonic, signals, hub, phases):
+    if wf is not None:
+        harmonic = wf.harmonic if harmonic is None else harmonic
+        sigs_req = _wf_signals(wf, signals)
+        if not wf.points:
+            raise InputError("the work folder has no recording yet", wf.path)
+        sets = [wf.harmonics_of(p, harmonic, sigs_req) for p in wf.points]
+        phase = [p.phase if p.phase in PHASES else "point" for p in wf.points]
+        numbers = [p.number for p in wf.points]
+    else:
+        harmonic = 1 if harmonic is None else harmonic
+        sets = _sets(inputs, harmonic, signals)
+        sigs_req = signals
+        phase = (_parse_phases(phases, len(sets)) if phases
+                 else (_journal_phases(inputs) if len(inputs) == len(sets) else None)
+                 or ["point"] * len(sets))
+        numbers = None
+    sigs = _pick(sets[0], sigs_req, harmonic)
+    amp = np.array([np.mean([hs.amp(sg, harmonic) for sg in sigs]) for hs in sets])
+    pred = None
+    if wf is not None:
+        pred = np.array([_predicted_mean(wf, p.index, sigs) if p.phase == "step" else np.nan
+                         for p in wf.points])
+    return dict(amp=amp, phase=phase, numbers=numbers, predicted=pred, harmonic=harmonic,
+                signals=sigs, unit=_unit(sets[0], sigs))
+
+
+def _harmonics(inputs, wf, harmonic, signals, hub, phases):
+    if wf is not None:
+        harmonic = wf.harmonic if harmonic is None else harmonic
+        if wf.baseline is None or not wf.steps:
+            raise InputError("the work folder has no baseline and controlled recording yet",
+                             wf.path)
+        last = wf.steps[-1]
+        sigs_req = _wf_signals(wf, signals) if not hub else signals
+        sets = [wf.harmonics_of(p, harmonic, sigs_req, hub) for p in (wf.baseline, last)]
+        labels = ("baseline", last.name)
+    else:
+        harmonic = 1 if harmonic is None else harmonic
+        sets = _sets(inputs, harmonic, signals, hub)
+        if len(sets) != 2:
+            raise InputError(f"harmonic bars need two recordings (baseline, controlled), got "
+                             f"{len(sets)}")
+        sigs_req = signals
+        labels = (f"baseline ({sets[0].label})", f"controlled ({sets[1].label})")
+    if hub and not signals:
+        sigs = [sg for sg in ("Fx", "Fy", "Fz", "Mx", "My") if sets[0].has(sg, harmonic)]
+    else:
+        sigs = _pick(sets[0], sigs_req, harmonic)
+    for sg in sigs:
+        sets[1].cs(sg, harmonic)
+    return dict(signals=sigs, baseline=[sets[0].amp(sg, harmonic) for sg in sigs],
+                controlled=[sets[1].amp(sg, harmonic) for sg in sigs], harmonic=harmonic,
+                units={sg: sets[0].units.get(sg, "") for sg in sigs}, labels=labels)
+
+
+def _tmatrix(inputs, wf, harmonic, signals, hub, phases):
+    if wf is not None:
+        if not wf.tmatrix or not Path(wf.tmatrix).is_file():
+            raise InputError("the work folder has no identified T yet", wf.path)
+        path = wf.tmatrix
+    else:
+        if len(inputs) != 1:
+            raise InputError(f"the T-matrix plot takes one T file, got {len(inputs)} inputs")
+        path = inputs[0]
+    d = read_tmatrix_doc(path)
+    return dict(rows=d["rows"], columns=d["columns"], T=d["T"], std_err=d["std_err"],
+                populated=d["populated"], unit=d["unit"])
+
+
+def _clock(inputs, wf, harmonic, signals, hub, phases):
+    if wf is not None:
+        harmonic = wf.harmonic if harmonic is None else harmonic
+        pts = ([wf.baseline] if wf.baseline else []) + wf.steps
+        if not pts:
+            raise InputError("the work folder has no baseline or step recording yet", wf.path)
+        sets = [wf.harmonics_of(p, harmonic, _wf_signals(wf, signals)) for p in pts]
+        steps = ["B" if p.phase == "baseline" else str(p.index) for p in pts]
+    else:
+        harmonic = 1 if harmonic is None else harmonic
+        sets = _sets(inputs, harmonic, signals)
+        steps = [str(i) for i in range(len(sets))]
+    sigs = _pick(sets[0], signals or (wf.signals if wf is not None else None), harmonic)
+    c = np.array([[hs.cs(sg, harmonic)[0] for sg in sigs] for hs in sets])
+    s = np.array([[hs.cs(sg, harmonic)[1] for sg in sigs] for hs in sets])
+    return dict(signals=sigs, c=c, s=s, steps=steps, harmonic=harmonic, unit=_unit(sets[0], sigs))
+
+
+_DATA = {"imbalance": _imbalance, "progression": _progression, "harmonics": _harmonics,
+         "tmatrix": _tmatrix, "clock": _clock}
+
+
+def plot_data(kind: str, inputs, *, harmonic: int | None = None, signals=None,
+              hub: bool = False, phases: str | None = None) -> dict:
+    """The keyword arguments of ``hhcctl.plots.plot_<kind>`` for the given inputs.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`KIND_NAMES`.
+    inputs : list of str or Path, or a WorkFolder
+        One work folder, or recordings / analysis documents (a T file for ``tmatrix``).
+    harmonic : int, optional
+        Order n (the run's order for a work folder, else 1).
+    signals : list of str, optional
+    hub : bool
+        Hub loads for the harmonic bars.
+    phases : str, optional
+        Comma list of phases for a list of recordings (progression).
+
+    Raises
+    ------
+    InputError, FormatError
+    """
+    if kind not in _DATA:
+        raise InputError(f"unknown plot kind {kind!r} (use {', '.join(KIND_NAMES)})")
+    wf = inputs if isinstance(inputs, WorkFolder) else None
+    if wf is None:
+        inputs = [Path(p) for p in inputs]
+        if not inputs:
+            raise InputError("no input given")
+        dirs = [p for p in inputs if p.is_dir()]
+        if dirs:
+            if len(inputs) != 1:
+                raise InputError("give one work folder, or files only", str(dirs[0]))
+            wf = read_workfolder(dirs[0])
+    if harmonic is not None and (not isinstance(harmonic, int) or harmonic < 1):
+        raise InputError(f"--harmonic must be a whole number >= 1, got {harmonic!r}")
+    return _DATA[kind](inputs, wf, harmonic, signals, hub, phases)
+
+
+def draw(kind: str, inputs, out, *, harmonic: int | None = None, signals=None,
+         hub: bool = False, phases: str | None = None, title: str | None = None):
+    """Read the inputs and draw one plot of ``kind`` to ``out`` (``.png`` / ``.svg``).
+
+    Returns
+    -------
+    ImbalancePlot, ProgressionPlot, HarmonicsPlot, TMatrixPlot or ClockPlot
+    """
+    from hhcctl import plots
+
+    if kind not in plots.KINDS:
+        raise InputError(f"unknown plot kind {kind!r} (use {', '.join(KIND_NAMES)})")
+    plots._outputs(out)  # refuse a bad output before reading anything
+    kw = plot_data(kind, inputs, harmonic=harmonic, signals=signals, hub=hub, phases=phases)
+    return plots.KINDS[kind](out, title=title, **kw)
+
+
+def draw_all(workdir, out_dir=None, fmt: str = "png", results: dict | None = None) -> list[str]:
+    """Draw every plot a loop work folder has data for.
+
+    Parameters
+    ----------
+    workdir : str, Path or WorkFolder
+    out_dir : str or Path, optional
+        Where to write (``WORKDIR/plots`` by default; created).
+    fmt : {"png", "svg"}
+    results : dict, optional
+        Filled with kind -> plot result (or the error message of a kind that was skipped).
+
+    Returns
+    -------
+    list of str
+        Paths written: ``imbalance``, ``progression``, ``harmonics``, ``tmatrix``,
+        ``clock`` (each only once the folder holds its data, e.g. no ``tmatrix`` before
+        identification).
+    """
+    wf = workdir if isinstance(workdir, WorkFolder) else read_workfolder(workdir)
+    if fmt not in ("png", "svg"):
+        raise InputError(f"unknown figure format {fmt!r} (use png or svg)")
+    out = Path(out_dir) if out_dir is not None else Path(wf.path) / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for kind in KIND_NAMES:
+        try:
+            res = draw(kind, wf, out / f"{kind}.{fmt}")
+        except InputError as exc:
+            if results is not None:
+                results[kind] = str(exc)
+            continue
+        if results is not None:
+            results[kind] = res
+        written.extend(res.paths)
+    return written

@@ -1,0 +1,625 @@
+"""The operator's pictures: imbalance, progression, harmonic bars, T heat map, clock chart.
+
+Each function takes plain numbers (numpy arrays, lists of names), draws one figure and
+writes it to one or more files, PNG or SVG by the suffix, and returns a small result
+object with the paths, the image size in pixels and the very arrays it drew, so tests
+(and the report) can check the picture against its inputs. Figures are built with
+:class:`matplotlib.figure.Figure` on an Agg canvas, never through pyplot, so nothing
+global changes and no display is needed; matplotlib is imported only when a plot is
+drawn. Files are written atomically (temp file and rename), so a report or a browser
+never reads half an image. Conventions of each picture: docs/plots.md.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hhcctl.errors import InputError
+
+__all__ = ["plot_imbalance", "plot_progression", "plot_harmonics", "plot_tmatrix",
+           "plot_clock", "ImbalancePlot", "ProgressionPlot", "HarmonicsPlot", "TMatrixPlot",
+           "ClockPlot", "rotating_imbalance", "KINDS", "FORMATS", "draw_all"]
+
+#: File suffixes a figure can be written to.
+FORMATS = (".png", ".svg")
+#: Pixels per inch of PNG output (figure sizes in inches are fixed per kind).
+DPI = 100
+
+_PHASE_STYLE = {
+    # phase: (marker, colour, legend label)
+    "baseline": ("s", "#222222", "baseline"),
+    "ident": ("o", "#1f77b4", "identification"),
+    "step": ("^", "#d62728", "controller step"),
+    "point": ("D", "#7f7f7f", "data point"),
+}
+
+
+# ------------------------------------------------------------------------------------
+# results
+# ------------------------------------------------------------------------------------
+@dataclass
+class _Plot:
+    paths: list
+    size_px: tuple
+
+
+@dataclass
+class ImbalancePlot(_Plot):
+    """What :func:`plot_imbalance` drew.
+
+    Attributes
+    ----------
+    signals : list of str
+    azimuth_deg : ndarray, shape (n,)
+    c, s : ndarray, shape (m, n)
+        n/rev cosine and sine of each transducer, one row per series (unit of the loads).
+    series : list of str
+    imbalance_amp, imbalance_rot_deg : ndarray, shape (m,)
+        Rotating-imbalance fit of each series (see :func:`rotating_imbalance`).
+    pattern_fraction : ndarray, shape (m,)
+        Share of the points' energy the rotating imbalance explains (0..1).
+    """
+
+    signals: list = field(default_factory=list)
+    azimuth_deg: np.ndarray = None
+    c: np.ndarray = None
+    s: np.ndarray = None
+    series: list = field(default_factory=list)
+    imbalance_amp: np.ndarray = None
+    imbalance_rot_deg: np.ndarray = None
+    pattern_fraction: np.ndarray = None
+
+
+@dataclass
+class ProgressionPlot(_Plot):
+    """What :func:`plot_progression` drew.
+
+    Attributes
+    ----------
+    numbers : ndarray of int, shape (P,)
+        Data-point numbers (x axis).
+    amp : ndarray, shape (P,)
+        Mean n/rev amplitude of each data point (y axis).
+    phase : list of str
+    predicted : ndarray, shape (P,)
+        Predicted amplitude where a proposal gave one, else NaN.
+    reduction_pct : ndarray, shape (P,)
+        ``100 * (1 - amp / amp[first baseline])`` (NaN without a baseline).
+    """
+
+    numbers: np.ndarray = None
+    amp: np.ndarray = None
+    phase: list = field(default_factory=list)
+    predicted: np.ndarray = None
+    reduction_pct: np.ndarray = None
+
+
+@dataclass
+class HarmonicsPlot(_Plot):
+    """What :func:`plot_harmonics` drew: amplitudes per signal, baseline and controlled."""
+
+    signals: list = field(default_factory=list)
+    baseline: np.ndarray = None
+    controlled: np.ndarray = None
+    reduction_pct: np.ndarray = None
+    harmonic: int = 1
+
+
+@dataclass
+class TMatrixPlot(_Plot):
+    """What :func:`plot_tmatrix` drew (populated columns only)."""
+
+    rows: list = field(default_factory=list)
+    columns: list = field(default_factory=list)
+    T: np.ndarray = None
+    std_err: np.ndarray = None
+
+
+@dataclass
+class ClockPlot(_Plot):
+    """What :func:`plot_clock` drew: one trace per signal over the steps.
+
+    Attributes
+    ----------
+    amp, phase_deg : ndarray, shape (m, n)
+        Radius and angle of each point; ``phase_deg = atan2(s, c)`` in [0, 360).
+    """
+
+    signals: list = field(default_factory=list)
+    steps: list = field(default_factory=list)
+    c: np.ndarray = None
+    s: np.ndarray = None
+    amp: np.ndarray = None
+    phase_deg: np.ndarray = None
+
+
+# ------------------------------------------------------------------------------------
+# shared
+# ------------------------------------------------------------------------------------
+def _outputs(out) -> list[Path]:
+    outs = [out] if isinstance(out, (str, os.PathLike)) else list(out)
+    if not outs:
+        raise InputError("no output file given")
+    paths = []
+    for o in outs:
+        p = Path(o)
+        if p.suffix.lower() not in FORMATS:
+            raise InputError(f"cannot write a figure as {p.suffix or 'a file without suffix'!r} "
+                             f"(use {' or '.join(FORMATS)})", str(p))
+        if not p.parent.is_dir():
+            raise InputError("the output folder does not exist", str(p))
+        paths.append(p)
+    return paths
+
+
+def _figure(width_in: float, height_in: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, out) -> tuple[list, tuple]:
+    """Write ``fig`` to every output atomically; return the paths and pixel size."""
+    paths = _outputs(out)
+    written = []
+    for p in paths:
+        fmt = p.suffix.lower()[1:]
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=p.suffix, dir=p.parent)
+        os.close(fd)
+        try:
+            # No software/date stamps: the same data give the same bytes.
+            meta = {"Software": None} if fmt == "png" else {"Date": None, "Creator": None}
+            fig.savefig(tmp, format=fmt, dpi=DPI, metadata=meta)
+            os.replace(tmp, p)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise
+        written.append(str(p))
+    w, h = fig.get_size_inches()
+    return written, (int(round(w * DPI)), int(round(h * DPI)))
+
+
+def _as_2d(a, name: str) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2:
+        raise InputError(f"{name} must be one row per series and one column per signal")
+    return a
+
+
+def _order(n: int) -> str:
+    return f"{n}/rev"
+
+
+def rotating_imbalance(c, s, azimuth_deg):
+    """The rotating-imbalance part of the transducers' n/rev coefficients.
+
+    A force rotating with the rotor loads a transducer at azimuth ``a_i`` as
+    ``A cos(psi - a_i - rho)``, so its coefficient point ``c_i + j s_i = A exp(j (a_i +
+    rho))`` sits at the transducer's azimuth turned by a common angle ``rho``: the points
+    repeat the transducers' layout around the shaft (the source paper's Fig. 6). The least
+    squares fit is ``w = mean_i (c_i + j s_i) exp(-j a_i)``, ``A = |w|``, ``rho = arg w``.
+
+    Parameters
+    ----------
+    c, s : array_like, shape (..., n)
+        Cosine and sine coefficients of the n transducers.
+    azimuth_deg : array_like, shape (n,)
+
+    Returns
+    -------
+    amp : ndarray, shape (...)
+        A, unit of the coefficients.
+    rot_deg : ndarray, shape (...)
+        rho in deg, in (-180, 180].
+    fraction : ndarray, shape (...)
+        ``n |w|^2 / sum |z_i|^2``: 1 for a pure rotating imbalance, 0 when none.
+    """
+    z = np.asarray(c, float) + 1j * np.asarray(s, float)
+    e = np.exp(-1j * np.deg2rad(np.asarray(azimuth_deg, float)))
+    w = (z * e).mean(axis=-1)
+    energy = (np.abs(z) ** 2).sum(axis=-1)
+    n = z.shape[-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(energy > 0, n * np.abs(w) ** 2 / energy, 0.0)
+    return np.abs(w), np.rad2deg(np.angle(w)), frac
+
+
+# ------------------------------------------------------------------------------------
+# imbalance (Fig. 6)
+# ------------------------------------------------------------------------------------
+def plot_imbalance(out, signals, c, s, azimuth_deg, *, series=None, harmonic: int = 1,
+                   unit: str = "N", title: str | None = None) -> ImbalancePlot:
+    """Transducers' n/rev cosine and sine as points in the (cos, sin) plane.
+
+    The points of one series are joined in transducer order; a dashed polygon shows the
+    fitted rotating imbalance (the transducers' layout turned and scaled), and grey ticks
+    on a ring show where the transducers stand around the shaft.
+
+    Parameters
+    ----------
+    out : str, Path or list of them
+        ``.png`` or ``.svg`` file(s).
+    signals : list of str
+        Transducer names (n).
+    c, s : array_like, shape (n,) or (m, n)
+        Coefficients, one row per series (e.g. baseline and final step).
+    azimuth_deg : array_like, shape (n,)
+        Transducer azimuths (measured like psi, from x toward y), deg.
+    series : list of str, optional
+        One legend label per row.
+    harmonic : int
+    unit : str
+    title : str, optional
+
+    Returns
+    -------
+    ImbalancePlot
+    """
+    signals = list(signals)
+    c, s = _as_2d(c, "c"), _as_2d(s, "s")
+    az = np.asarray(azimuth_deg, float).reshape(-1)
+    n = len(signals)
+    if not n or c.shape != s.shape or c.shape[1] != n or az.size != n:
+        raise InputError("imbalance plot: c, s and azimuths need one value per transducer "
+                         f"({n} transducers, c {c.shape}, s {s.shape}, azimuths {az.size})")
+    m = c.shape[0]
+    series = list(series) if series is not None else [f"series {i + 1}" for i in range(m)]
+    if len(series) != m:
+        raise InputError("imbalance plot: one series label per row of c and s")
+    amp, rot, frac = rotating_imbalance(c, s, az)
+
+    fig = _figure(7.0, 7.0)
+    ax = fig.add_subplot(1, 1, 1)
+    lim = float(np.nanmax(np.hypot(c, s))) if np.isfinite(c).any() else 1.0
+    lim = 1.18 * (lim if lim > 0 else 1.0)
+    colours = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
+    # Where the transducers stand around the shaft: ticks on a ring at their azimuths.
+    ring = 1.08 * lim / 1.18
+    th = np.deg2rad(az)
+    for t, name in zip(th, signals):
+        ax.plot([0.93 * ring * np.cos(t), ring * np.cos(t)],
+                [0.93 * ring * np.sin(t), ring * np.sin(t)], color="0.6", lw=2)
+    circ = np.linspace(0, 2 * np.pi, 181)
+    ax.plot(ring * np.cos(circ), ring * np.sin(circ), color="0.85", lw=0.8)
+    for i in range(m):
+        col = colours[i % len(colours)]
+        ax.plot(np.r_[c[i], c[i, :1]], np.r_[s[i], s[i, :1]], "-", color=col, lw=0.8, alpha=0.5)
+        ax.plot(c[i], s[i], "o", color=col, ms=8,
+                label=f"{series[i]}: A = {amp[i]:.3g} {unit}, rot {rot[i]:+.0f} deg")
+        ideal = amp[i] * np.exp(1j * (th + np.deg2rad(rot[i])))
+        ax.plot(np.r_[ideal.real, ideal.real[:1]], np.r_[ideal.imag, ideal.imag[:1]], "--",
+                color=col, lw=0.8, alpha=0.6)
+        for j, name in enumerate(signals):
+            ax.annotate(name, (c[i, j], s[i, j]), textcoords="offset points", xytext=(6, 5),
+                        fontsize=9, color=col)
+    ax.axhline(0, color="0.5", lw=0.6)
+    ax.axvline(0, color="0.5", lw=0.6)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.grid(True, color="0.92")
+    ax.set_xlabel(f"{_order(harmonic)} cosine, {unit}")
+    ax.set_ylabel(f"{_order(harmonic)} sine, {unit}")
+    ax.set_title(title or f"Imbalance plot: {_order(harmonic)} of {', '.join(signals)}")
+    ax.legend(loc="lower left", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    paths, size = _save(fig, out)
+    return ImbalancePlot(paths=paths, size_px=size, signals=signals, azimuth_deg=az, c=c, s=s,
+                         series=series, imbalance_amp=amp, imbalance_rot_deg=rot,
+                         pattern_fraction=frac)
+
+
+# ------------------------------------------------------------------------------------
+# progression (Fig. 7)
+# ------------------------------------------------------------------------------------
+def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic: int = 1,
+                     signals=None, unit: str = "N", title: str | None = None) -> ProgressionPlot:
+    """Mean n/rev amplitude over the data points, marked by phase.
+
+    Baseline squares, identification circles, controller-step triangles (the source
+    paper's Fig. 7); open triangles show what each proposal predicted.
+
+    Parameters
+    ----------
+    out : str, Path or list of them
+    amp : array_like, shape (P,)
+        Mean amplitude of each data point (unit ``unit``).
+    phase : list of str, length P
+        ``"baseline"``, ``"ident"``, ``"step"`` or ``"point"`` (unknown).
+    numbers : array_like of int, optional
+        Data-point numbers (1..P by default).
+    predicted : array_like, shape (P,), optional
+        Predicted amplitude (NaN where none).
+    harmonic : int
+    signals : list of str, optional
+        The signals averaged (for the axis label).
+    unit : str
+    title : str, optional
+
+    Returns
+    -------
+    ProgressionPlot
+    """
+    amp = np.asarray(amp, float).reshape(-1)
+    P = amp.size
+    phase = [str(p) for p in phase]
+    if P == 0 or len(phase) != P:
+        raise InputError(f"progression plot: one phase per data point ({P} points, "
+                         f"{len(phase)} phases)")
+    bad = sorted({p for p in phase if p not in _PHASE_STYLE})
+    if bad:
+        raise InputError(f"progression plot: unknown phase {', '.join(bad)} "
+                         f"(use {', '.join(_PHASE_STYLE)})")
+    numbers = np.arange(1, P + 1) if numbers is None else np.asarray(numbers, int).reshape(-1)
+    pred = np.full(P, np.nan) if predicted is None else np.asarray(predicted, float).reshape(-1)
+    if numbers.size != P or pred.size != P:
+        raise InputError("progression plot: numbers and predicted need one value per point")
+    base = [i for i, p in enumerate(phase) if p == "baseline"]
+    red = 100.0 * (1.0 - amp / amp[base[0]]) if base and amp[base[0]] > 0 else np.full(P, np.nan)
+
+    fig = _figure(9.0, 5.0)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(numbers, amp, "-", color="0.75", lw=1, zorder=1)
+    for ph, (mk, col, lab) in _PHASE_STYLE.items():
+        sel = np.array([p == ph for p in phase])
+        if sel.any():
+            ax.plot(numbers[sel], amp[sel], mk, color=col, ms=8 if ph != "step" else 10,
+                    label=lab, zorder=3)
+    has_pred = np.isfinite(pred)
+    if has_pred.any():
+        ax.plot(numbers[has_pred], pred[has_pred], "^", mfc="none", mec="#d62728", ms=11,
+                label="predicted", zorder=2)
+    for i, p in enumerate(phase):
+        if p == "step" and np.isfinite(red[i]):
+            ax.annotate(f"{-red[i] + 0.0:+.1f} %", (numbers[i], amp[i]), textcoords="offset points",
+                        xytext=(0, 10), ha="center", fontsize=8, color="#d62728")
+    top = float(np.nanmax(np.r_[amp, pred[has_pred]])) if P else 1.0
+    ax.set_ylim(0, 1.15 * top if top > 0 else 1.0)
+    ax.set_xlabel("data point no.")
+    what = f"mean of {', '.join(signals)}" if signals else "mean"
+    ax.set_ylabel(f"{_order(harmonic)} amplitude ({what}), {unit}")
+    ax.set_title(title or f"Progression of the average {_order(harmonic)} amplitude")
+    ax.grid(True, color="0.92")
+    ax.legend(loc="upper right", fontsize=8)
+    if P <= 40:
+        ax.set_xticks(numbers)
+    fig.tight_layout()
+    paths, size = _save(fig, out)
+    return ProgressionPlot(paths=paths, size_px=size, numbers=numbers, amp=amp, phase=phase,
+                           predicted=pred, reduction_pct=red)
+
+
+# ------------------------------------------------------------------------------------
+# harmonic bars (Fig. 2)
+# ------------------------------------------------------------------------------------
+def plot_harmonics(out, signals, baseline, controlled, *, harmonic: int = 1, units=None,
+                   labels=("baseline", "controlled"), title: str | None = None) -> HarmonicsPlot:
+    """Bars of the n/rev amplitude of each load, baseline against controlled.
+
+    Parameters
+    ----------
+    out : str, Path or list of them
+    signals : list of str
+    baseline, controlled : array_like, shape (n,)
+        Amplitudes A_n per signal (unit of each signal).
+    harmonic : int
+    units : dict, optional
+        signal -> unit (shown under each bar pair).
+    labels : (str, str)
+    title : str, optional
+
+    Returns
+    -------
+    HarmonicsPlot
+    """
+    signals = list(signals)
+    b = np.asarray(baseline, float).reshape(-1)
+    k = np.asarray(controlled, float).reshape(-1)
+    if not signals or b.size != len(signals) or k.size != len(signals):
+        raise InputError("harmonic bars: one baseline and one controlled amplitude per signal")
+    units = units or {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        red = np.where(b > 0, 100.0 * (1.0 - k / b), np.nan)
+    fig = _figure(max(6.0, 1.1 * len(signals) + 3.0), 5.0)
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(len(signals))
+    wdt = 0.38
+    ax.bar(x - wdt / 2, b, wdt, color="#7f7f7f", label=labels[0])
+    ax.bar(x + wdt / 2, k, wdt, color="#1f77b4", label=labels[1])
+    for i in range(len(signals)):
+        if np.isfinite(red[i]):
+            ax.annotate(f"{-red[i]:+.1f} %", (x[i] + wdt / 2, k[i]), textcoords="offset points",
+                        xytext=(0, 3), ha="center", fontsize=8)
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{sg}\n[{units.get(sg, '')}]" if units.get(sg) else sg for sg in signals])
+    ax.set_ylabel(f"{_order(harmonic)} amplitude")
+    ax.set_title(title or f"{_order(harmonic)} loads: {labels[0]} and {labels[1]}")
+    ax.grid(True, axis="y", color="0.92")
+    ax.legend(fontsize=8)
+    top = float(np.nanmax(np.r_[b, k])) if np.isfinite(np.r_[b, k]).any() else 1.0
+    ax.set_ylim(0, 1.15 * top if top > 0 else 1.0)
+    fig.tight_layout()
+    paths, size = _save(fig, out)
+    return HarmonicsPlot(paths=paths, size_px=size, signals=signals, baseline=b, controlled=k,
+                         reduction_pct=red, harmonic=int(harmonic))
+
+
+# ------------------------------------------------------------------------------------
+# T matrix heat map
+# ------------------------------------------------------------------------------------
+def plot_tmatrix(out, rows, columns, T, std_err=None, *, populated=None, unit: str = "N/deg",
+                 title: str | None = None) -> TMatrixPlot:
+    """Heat map of T (annotated values) beside a heat map of its standard errors.
+
+    Parameters
+    ----------
+    out : str, Path or list of them
+    rows, columns : list of str
+        Load-coefficient and control labels.
+    T : array_like, shape (len(rows), len(columns))
+    std_err : array_like, same shape, optional
+        Standard error of each entry (only the T panel is drawn without it).
+    populated : list of bool, optional
+        Columns to show (unpopulated ones, e.g. the paper's four empty columns in
+        tracking mode, are left out).
+    unit : str
+    title : str, optional
+
+    Returns
+    -------
+    TMatrixPlot
+    """
+    rows, columns = list(rows), list(columns)
+    T = np.asarray(T, float)
+    if T.ndim != 2 or T.shape != (len(rows), len(columns)) or T.size == 0:
+        raise InputError(f"T-matrix plot: T must be {len(rows)} x {len(columns)} (rows x "
+                         f"columns), got shape {T.shape}")
+    se = None if std_err is None else np.asarray(std_err, float)
+    if se is not None and se.shape != T.shape:
+        raise InputError(f"T-matrix plot: standard errors {se.shape} do not match T {T.shape}")
+    keep = (np.ones(len(columns), bool) if populated is None
+            else np.asarray(populated, bool).reshape(-1))
+    if keep.size != len(columns):
+        raise InputError("T-matrix plot: one populated flag per column")
+    keep &= np.isfinite(T).any(axis=0)
+    if not keep.any():
+        raise InputError("T-matrix plot: no populated column with numbers")
+    T = T[:, keep]
+    columns = [c for c, k in zip(columns, keep) if k]
+    if se is not None:
+        se = se[:, keep]
+        if not np.isfinite(se).any():
+            se = None
+    m, n = T.shape
+    panels = 2 if se is not None else 1
+    cell_w, cell_h = 0.95, 0.42
+    fig = _figure(max(6.0, panels * (cell_w * n + 2.6)), max(4.0, cell_h * m + 2.0))
+    annotate = m * n <= 400
+    fs = 7 if n <= 8 else 6
+
+    def panel(ax, data, cmap, vmin, vmax, fmt, name):
+        im = ax.imshow(data, cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
+        ax.set_xticks(np.arange(n))
+        ax.set_xticklabels(columns, rotation=45, ha="right", fontsize=8)
+        ax.set_yticks(np.arange(m))
+        ax.set_yticklabels(rows, fontsize=8)
+        ax.set_title(name, fontsize=10)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03).ax.tick_params(labelsize=7)
+        if annotate:
+            span = max(abs(vmin), abs(vmax)) or 1.0
+            for i in range(m):
+                for j in range(n):
+                    v = data[i, j]
+                    if np.isfinite(v):
+                        dark = abs(v) > 0.6 * span if vmin < 0 else v > vmin + 0.6 * (vmax - vmin)
+                        ax.text(j, i, fmt(i, j), ha="center", va="center", fontsize=fs,
+                                color="white" if dark else "black")
+
+    axes = [fig.add_subplot(1, panels, k + 1) for k in range(panels)]
+    vmax = float(np.nanmax(np.abs(T))) or 1.0
+    panel(axes[0], T, "RdBu_r", -vmax, vmax, lambda i, j: f"{T[i, j]:.3g}", f"T, {unit}")
+    if se is not None:
+        smax = float(np.nanmax(se)) or 1.0
+        panel(axes[1], se, "viridis", 0.0, smax,
+              lambda i, j: f"{se[i, j]:.2g}\n({100 * se[i, j] / abs(T[i, j]):.0f}%)"
+              if T[i, j] != 0 else f"{se[i, j]:.2g}", f"standard error, {unit} (of |T|)")
+    fig.suptitle(title or f"Transfer matrix T ({m} x {n} populated)", fontsize=11)
+    fig.tight_layout()
+    paths, size = _save(fig, out)
+    return TMatrixPlot(paths=paths, size_px=size, rows=rows, columns=columns, T=T, std_err=se)
+
+
+# ------------------------------------------------------------------------------------
+# clock chart
+# ------------------------------------------------------------------------------------
+def plot_clock(out, signals, c, s, *, steps=None, harmonic: int = 1, unit: str = "N",
+               title: str | None = None) -> ClockPlot:
+    """Polar "clock" chart of the n/rev vector per step, one joined trace per signal.
+
+    Radius is the amplitude ``hypot(c, s)``, angle the phase ``atan2(s, c)``, drawn from
+    12 o'clock clockwise as track-and-balance tools do; points carry their step labels.
+
+    Parameters
+    ----------
+    out : str, Path or list of them
+    signals : list of str
+    c, s : array_like, shape (m, n)
+        Coefficients of the n signals at m steps (in step order).
+    steps : list of str, optional
+        Step labels (``"B"``, ``"1"``, ...; 0..m-1 by default).
+    harmonic : int
+    unit : str
+    title : str, optional
+
+    Returns
+    -------
+    ClockPlot
+    """
+    signals = list(signals)
+    c = np.asarray(c, float)
+    s = np.asarray(s, float)
+    if c.ndim == 1:
+        c, s = c[:, None], s[:, None]
+    if c.ndim != 2 or c.shape != s.shape or c.shape[1] != len(signals) or c.shape[0] == 0:
+        raise InputError(f"clock chart: c and s must be steps x signals ({len(signals)} "
+                         f"signals, c {c.shape}, s {s.shape})")
+    m = c.shape[0]
+    steps = [str(x) for x in steps] if steps is not None else [str(i) for i in range(m)]
+    if len(steps) != m:
+        raise InputError("clock chart: one label per step")
+    amp = np.hypot(c, s)
+    ph = np.mod(np.rad2deg(np.arctan2(s, c)), 360.0)
+
+    fig = _figure(7.0, 7.0)
+    ax = fig.add_subplot(1, 1, 1, projection="polar")
+    ax.set_theta_zero_location("N")
+    ax.set_theta_direction(-1)
+    colours = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2"]
+    for j, name in enumerate(signals):
+        col = colours[j % len(colours)]
+        t = np.deg2rad(ph[:, j])
+        ax.plot(t, amp[:, j], "-", color=col, lw=1, alpha=0.7)
+        ax.plot(t, amp[:, j], "o", color=col, ms=6, label=name)
+        ax.plot(t[-1:], amp[-1:, j], "*", color=col, ms=13)
+        for i in range(m):
+            ax.annotate(steps[i], (t[i], amp[i, j]), textcoords="offset points", xytext=(5, 4),
+                        fontsize=8, color=col)
+    top = float(np.nanmax(amp)) if np.isfinite(amp).any() else 1.0
+    ax.set_ylim(0, 1.1 * top if top > 0 else 1.0)
+    ax.set_title(title or f"{_order(harmonic)} vector per step ({unit}, phase atan2(s, c) "
+                 "clockwise from 12 o'clock)", fontsize=10, pad=18)
+    ax.legend(loc="upper right", bbox_to_anchor=(1.12, 1.08), fontsize=8)
+    fig.tight_layout()
+    paths, size = _save(fig, out)
+    return ClockPlot(paths=paths, size_px=size, signals=signals, steps=steps, c=c, s=s,
+                     amp=amp, phase_deg=ph)
+
+
+#: Plot kind -> function.
+KINDS = {
+    "imbalance": plot_imbalance,
+    "progression": plot_progression,
+    "harmonics": plot_harmonics,
+    "tmatrix": plot_tmatrix,
+    "clock": plot_clock,
+}
+
+
+def draw_all(workdir, out_dir=None, fmt: str = "png") -> list[str]:
+    """Draw every plot a loop work folder has data for (see :func:`hhcctl.plot_sources.draw_all`)."""
+    from hhcctl.plot_sources import draw_all as _draw_all
+
+    return _draw_all(workdir, out_dir=out_dir, fmt=fmt)

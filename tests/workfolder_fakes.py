@@ -1,0 +1,155 @@
+"""Build loop work folders and recordings with known harmonics for the plot/report tests.
+
+A rotating imbalance loads the Z transducer at azimuth a_i as A_i cos(psi - a_i - rho),
+so its 1/rev coefficients are c_i = A_i cos(a_i + rho), s_i = A_i sin(a_i + rho): the
+truth every plot is checked against.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from hhcctl.formats.tedas import write_tdx
+from hhcctl.pipelines.analysis import analyze
+from hhcctl.pipelines.proposal import Proposal
+from hhcctl.pipelines.tmatrix import TMatrix
+
+S = 64
+R = 16
+SCALE = 0.02
+ZS = ["Z1", "Z2", "Z3", "Z4"]
+AZ = [45.0, 135.0, 225.0, 315.0]
+#: The paper's baseline amplitudes (Table 2), N.
+BASE_AMP = np.array([131.9, 134.0, 135.0, 128.1])
+
+
+def pattern(amps, rho_deg, az=AZ):
+    """1/rev (c, s) of each transducer for a rotating imbalance."""
+    t = np.deg2rad(np.asarray(az) + rho_deg)
+    amps = np.asarray(amps, float)
+    return amps * np.cos(t), amps * np.sin(t)
+
+
+def write_recording(path, c, s, *, az=AZ, names=ZS, controls=None, test_point="TP1",
+                    noise=0.3, seed=0, dc=200.0):
+    """A .tdx recording whose channels carry the given 1/rev coefficients."""
+    rng = np.random.default_rng(seed)
+    psi = 2 * np.pi * np.arange(S) / S
+    x = (dc + np.asarray(c)[None, :] * np.cos(psi)[:, None]
+         + np.asarray(s)[None, :] * np.sin(psi)[:, None])
+    x = np.broadcast_to(x, (R, S, len(names))) + rng.normal(0, noise, (R, S, len(names)))
+    header = {
+        "format": "tedas-like", "version": 1, "samples_per_rev": S,
+        "start_utc": "2026-01-01T00:00:00.000Z", "test_point": test_point,
+        "rotor": {"blades": 4, "radius_m": 2.0, "nominal_hz": 17.5, "speed_tolerance": 0.01},
+        "channels": [{"name": n, "unit": "N", "scale": SCALE, "offset": 0.0, "kind": "balance",
+                      "azimuth_deg": a, "radius_m": 0.13} for n, a in zip(names, az)],
+        "controls": controls or {"theta0_deg": 6.0, "offsets_deg": [0.0, 0.0, 0.0, 0.0],
+                                 "thrust_compensation": True},
+    }
+    counts = np.clip(np.round(x / SCALE), -32767, 32766).astype(np.int16)
+    write_tdx(path, header, counts)
+    return Path(path)
+
+
+def make_workfolder(root, *, steps=3, idents=10, with_t=True, stop=True, truncated_tail=False):
+    """A complete tracking-mode work folder; returns (root, truth dict)."""
+    root = Path(root)
+    for sub in ("recordings", "analysis", "proposals", "plots"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(42)
+    run = {"mode": "tracking", "scenario": "paper-hover-tracking", "limit_deg": 0.3,
+           "signals": ZS, "harmonic": 1, "steps": steps, "target_pct": 94.2,
+           "auto_approve": True, "started_utc": "2026-01-01T00:00:00Z"}
+    (root / "run.json").write_text(json.dumps(run))
+    events = []
+    truth = {"c": [], "s": [], "phase": [], "offsets": [], "pred": {}}
+
+    def record(phase, index, amps, rho, offsets, seed):
+        c, s = pattern(amps, rho)
+        name = f"{phase}-{index:02d}"
+        ctr = {"theta0_deg": 6.0, "offsets_deg": [float(v) for v in offsets],
+               "thrust_compensation": True}
+        rec = write_recording(root / "recordings" / f"{name}.tdx", c, s, controls=ctr,
+                              test_point=name, seed=seed)
+        doc = analyze(rec, harmonics=[0, 1], signals=ZS, interference=False).to_json()
+        doc["file"] = f"recordings/{name}.tdx"
+        (root / "analysis" / f"{name}.json").write_text(json.dumps(doc))
+        events.append({"t_utc": "2026-01-01T00:00:00Z", "event": "recording", "phase": phase,
+                       "index": index, "path": f"recordings/{name}.tdx",
+                       "analysis": f"analysis/{name}.json", "controls": ctr})
+        truth["c"].append([doc["harmonics"][z]["1"]["c"] for z in ZS])
+        truth["s"].append([doc["harmonics"][z]["1"]["s"] for z in ZS])
+        truth["phase"].append(phase)
+        truth["offsets"].append(list(offsets))
+
+    record("baseline", 0, BASE_AMP, 20.0, [0, 0, 0, 0], 1)
+    for i in range(1, idents + 1):
+        off = rng.uniform(-0.3, 0.3, 4)
+        record("ident", i, BASE_AMP * rng.uniform(0.7, 1.3), 20 + rng.uniform(-40, 40), off, 10 + i)
+    if with_t:
+        rows = [f"{z}.1{p}" for z in ZS for p in "cs"]
+        cols = ["dtheta_01", "dtheta_02", "dtheta_03", "dtheta_04",
+                "theta_2c", "theta_2s", "theta_3c", "theta_3s"]
+        T = np.full((8, 8), np.nan)
+        T[:, :4] = rng.normal(0, 300, (8, 4))
+        se = np.full((8, 8), np.nan)
+        se[:, :4] = np.abs(rng.normal(0, 10, (8, 4))) + 1
+        tm = TMatrix(mode="tracking", rows=rows, columns=cols, populated=[True] * 4 + [False] * 4,
+                     T=T, std_error=se, units={"rows": {r: "N" for r in rows}, "columns": "deg"},
+                     signals=ZS, harmonics=[1], method="batch_ls",
+                     quality={"condition": 3.2, "residual_rms": 1.5, "noise_floor": 1.1,
+                              "singular_values": [900.0, 610.0, 400.0, 280.0]})
+        tm.write(root / "T.json")
+        truth["T"], truth["se"], truth["rows"], truth["cols"] = T, se, rows, cols
+        events.append({"t_utc": "2026-01-01T00:00:00Z", "event": "identified",
+                       "tmatrix": "T.json", "quality": {"condition": 3.2, "ident_points": idents}})
+    factors = [0.126, 0.07, 0.058, 0.05, 0.045][:steps]
+    step_offsets = [[0.12, -0.15, -0.16, 0.19], [0.14, -0.17, -0.18, 0.21],
+                    [0.15, -0.18, -0.18, 0.21], [0.15, -0.18, -0.18, 0.21],
+                    [0.15, -0.18, -0.18, 0.21]]
+    prev = [0.0, 0.0, 0.0, 0.0]
+    for k in range(1, steps + 1):
+        g = step_offsets[k - 1]
+        pred_amp = {z: float(a) for z, a in zip(ZS, BASE_AMP * factors[k - 1] * 0.9)}
+        prop = Proposal(mode="tracking", gamma_deg=g, gamma_prev_deg=prev,
+                        labels=["dtheta_01", "dtheta_02", "dtheta_03", "dtheta_04"],
+                        limits={"delta_deg": 0.3, "constraint": "box", "max_step_deg": None},
+                        thrust={"policy": "compensate", "compensation": True,
+                                "predicted_change_N": 0.0},
+                        predicted={"coefficients": {}, "amplitudes": pred_amp,
+                                   "reduction_pct": 100 * (1 - 0.9 * factors[k - 1]),
+                                   "amplitudes_current": {}},
+                        active_constraints=[], solver={"name": "interior_point", "iterations": 9,
+                                                       "status": "optimal"},
+                        tmatrix={"path": "T.json", "sha256": "0" * 64},
+                        recording={"path": "x", "sha256": "0" * 64},
+                        created_utc="2026-01-01T00:00:00Z")
+        prop.write(root / "proposals" / f"step-{k:02d}.json")
+        truth["pred"][k] = float(np.mean(list(pred_amp.values())))
+        events.append({"t_utc": "t", "event": "proposal", "step": k,
+                       "path": f"proposals/step-{k:02d}.json"})
+        events.append({"t_utc": "t", "event": "approval", "step": k, "approved": True,
+                       "operator": "auto", "auto": True})
+        events.append({"t_utc": "t", "event": "pushed", "step": k, "command_id": f"cmd-{k}",
+                       "applied": {"offsets_deg": g, "thrust_compensation": True}})
+        record("step", k, BASE_AMP * factors[k - 1], 20.0 + 10 * k, g, 100 + k)
+        amp = float(np.mean(np.hypot(truth["c"][-1], truth["s"][-1])))
+        events.append({"t_utc": "t", "event": "step_result", "step": k, "mean_amp": amp,
+                       "reduction_pct": 100 * (1 - factors[k - 1]),
+                       "predicted_reduction_pct": 100 * (1 - 0.9 * factors[k - 1]),
+                       "thrust_change_N": -11.8 + k})
+        prev = g
+    if stop:
+        events.append({"t_utc": "t", "event": "stop", "reason": "steps",
+                       "message": f"{steps} steps done"})
+    text = "".join(json.dumps(e) + "\n" for e in events)
+    if truncated_tail:
+        text += '{"t_utc": "t", "event": "reco'
+    (root / "journal.jsonl").write_text(text)
+    truth = {k: (np.asarray(v) if k in ("c", "s") else v) for k, v in truth.items()}
+    truth["amp"] = np.hypot(truth["c"], truth["s"])
+    return root, truth
