@@ -272,11 +272,20 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     #: A drift below this fraction of the harmonic's amplitude is accepted anyway.
     STEADY_REL_TOL = 0.02
     #: Revolutions used for the interference search (a run of consecutive ones).
-    INTERFERENCE_MAX_REVS = 32
+    INTERFERENCE_MAX_REVS = 64
+    #: Revolutions of the local synchronous average removed before the search (0: the
+    #: average over the whole run, which leaves tones close to an order intact).
+    INTERFERENCE_AVERAGE_REVS = 0
     INTERFERENCE_MIN_REVS = 4
     #: A tone must stand this far above the residual's median power (here 20 dB).
     INTERFERENCE_SNR = 100.0
     INTERFERENCE_MAX_TONES = 3
+    #: ... and this far above the median power of its neighbourhood (here 10 dB).
+    INTERFERENCE_LOCAL_SNR = 10.0
+    #: Parts of the run whose fitted complex amplitudes must agree ...
+    INTERFERENCE_SEGMENTS = 4
+    #: ... within this fraction of their mean.
+    INTERFERENCE_COHERENCE = 0.3
 
 
 def parse_label(label: str) -> tuple[str, int, str]:
@@ -539,7 +548,7 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
     S = rec.samples_per_rev
     idx = rec.channel_indices(channels)
     x = rec.physical(run, channels)  # (R, S, C)
-    x -= x.mean(axis=0, keepdims=True)
+    x = _remove_orders(x)
     flat = x.reshape(R * S, len(idx))
     N = R * S
     win = np.hanning(N)
@@ -569,6 +578,15 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
                 continue
             if len(taken) >= defaults.INTERFERENCE_MAX_TONES:
                 break
+            # A line must also stand above its own neighbourhood: slow random modulation
+            # of the orders (recirculation) makes broad humps that clear the global floor
+            # but not their surroundings.
+            half = max(8, R // 2)
+            lo, hi = max(1, b - half), min(p.size, b + half + 1)
+            nb = np.r_[lo:max(lo, b - 3), min(hi, b + 4):hi]
+            nb = nb[~near_order[nb]] if nb.size else nb
+            if nb.size and p[b] < defaults.INTERFERENCE_LOCAL_SNR * np.median(p[nb]):
+                continue
             taken.append(int(b))
             # Parabolic interpolation on log power for the fractional bin.
             la, lb, lc = np.log(p[b - 1] + 1e-300), np.log(p[b]), np.log(p[b + 1] + 1e-300)
@@ -581,9 +599,17 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
             basis = np.stack([np.cos(2 * np.pi * f_rev * t), np.sin(2 * np.pi * f_rev * t)], 1)
             # The residual had its synchronous average removed: remove it from the basis
             # too, so the fit is exact rather than short by the tone's own average.
-            basis = basis.reshape(R, S, 2)
-            basis = (basis - basis.mean(axis=0, keepdims=True)).reshape(N, 2)
+            basis = _remove_orders(basis.reshape(R, S, 2)).reshape(N, 2)
             coef, *_ = np.linalg.lstsq(basis, flat[:, ci], rcond=None)
+            # A line is coherent: every quarter of the run sees the same amplitude and
+            # phase. Random modulation of the orders (recirculation) is not, however sharp
+            # its periodogram peaks look.
+            seg = np.array_split(np.arange(N), defaults.INTERFERENCE_SEGMENTS)
+            z = np.array([np.linalg.lstsq(basis[g], flat[g, ci], rcond=None)[0] @ [1, -1j]
+                          for g in seg])
+            zm = z.mean()
+            if np.abs(z - zm).max() > defaults.INTERFERENCE_COHERENCE * abs(zm):
+                continue
             amp = float(np.hypot(*coef))
             phase = float(np.arctan2(-coef[1], coef[0]))
             # Phase of the tone at each used revolution, from its rev_index.
@@ -599,6 +625,25 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
                 error_mean={int(n): float(e) for n, e in zip(orders, err_mean)},
             ))
     return out
+
+
+def _remove_orders(x: np.ndarray) -> np.ndarray:
+    """Subtract the local synchronous average (centred over a few revolutions).
+
+    What varies slowly from revolution to revolution at each azimuth is rotor-order
+    content, wander included (recirculation moves the orders over several revolutions);
+    a tone that is not an order advances its phase from one revolution to the next and
+    mostly survives. Linear in x, so a fit through the same operator is exact.
+    """
+    R = x.shape[0]
+    w = min(defaults.INTERFERENCE_AVERAGE_REVS, R)
+    if w <= 0 or w >= R:
+        return x - x.mean(axis=0, keepdims=True)
+    half = w // 2
+    csum = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+    lo = np.clip(np.arange(R) - half, 0, R - w)
+    avg = (csum[lo + w] - csum[lo]) / w
+    return x - avg
 
 
 def _leak_at(f_rev, orders, S, amp, phases):
