@@ -797,7 +797,7 @@ def read_mcap(path) -> Recording:
         Not an MCAP file, no (or a damaged) ``tedas_header`` metadata, or messages that do
         not follow the archive's schema.
     """
-    from hhcctl.formats.tedas import _parse_channels, validate_header
+    from hhcctl.formats.tedas import parse_channels, validate_header
 
     path = str(path)
     try:
@@ -849,7 +849,7 @@ def read_mcap(path) -> Recording:
     source_damage = optional.get(META_DAMAGE, {})
 
     S = int(header["samples_per_rev"])
-    channels = _parse_channels(header)
+    channels = parse_channels(header)
     names = [c.name for c in channels]
     rev_id = layout.get("revolution_channel_id")
     if rev_id is None:

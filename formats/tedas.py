@@ -41,6 +41,7 @@ __all__ = [
     "TdxWriter",
     "block_dtype",
     "validate_header",
+    "parse_channels",
 ]
 
 MAGIC = b"TEDASX01"
@@ -154,7 +155,8 @@ def validate_header(header, path: str | None = None) -> None:
         raise FormatError("controls is not an object", path, fault="controls")
 
 
-def _parse_channels(header: dict) -> list[Channel]:
+def parse_channels(header: dict) -> list[Channel]:
+    """The channel table of a validated header as :class:`Channel` objects."""
     out = []
     for ch in header["channels"]:
         meta = {k: v for k, v in ch.items() if k not in ("name", "unit", "scale", "offset", "kind")}
@@ -369,7 +371,7 @@ def read_tdx(path) -> Recording:
     with f:
         header, data_start = _read_preamble_and_header(f, path, size)
         S = int(header["samples_per_rev"])
-        channels = _parse_channels(header)
+        channels = parse_channels(header)
         C = len(channels)
         report = DamageReport()
         if size > data_start:
@@ -499,7 +501,7 @@ class TdxWriter:
         st[sat] |= STATUS_OVERRANGE
         blocks["status"] = st
         blocks["samples"] = counts
-        buf = blocks.view(np.uint8).reshape(R, -1)
+        buf = blocks.view(np.uint8).reshape(R, self._dt.itemsize)
         B = self._dt.itemsize
         crcs = [zlib.crc32(buf[i, 4:B - 4]) for i in range(R)]
         blocks["crc"] = crcs
@@ -563,3 +565,4 @@ def write_tdx(path, header: dict, counts: np.ndarray, *, rev_index=None, t_pulse
         w.write(counts, rev_index=rev_index, t_pulse_ns=t_pulse_ns, period_ns=period_ns,
                 status=status)
     return Path(path)
+

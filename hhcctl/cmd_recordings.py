@@ -182,9 +182,16 @@ class _plain:
               help="The MCAP archive to write.")
 @click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd",
               show_default=True, help="Chunk compression.")
-def convert_cmd(file, output, compression):
-    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on."""
+@click.option("--harmonics", default="0-8", show_default=True,
+              help="Orders on /balance/harmonics, e.g. 0-8 or 1,4.")
+@click.option("--chunk-size", type=click.IntRange(min=1024), default=1 << 20, show_default=True,
+              help="Uncompressed bytes per MCAP chunk.")
+def convert_cmd(file, output, compression, harmonics, chunk_size):
+    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on (see docs/mcap.md)."""
     from hhcctl.formats.mcap_archive import write_mcap
+    from hhcctl.pipelines.harmonics import parse_harmonics
 
-    res = write_mcap(file, output, compression=compression)
-    click.echo(f"{output}: {getattr(res, 'revolutions', '?')} revolutions, {compression}")
+    res = write_mcap(file, output, compression=compression, harmonics=parse_harmonics(harmonics),
+                     chunk_size=chunk_size)
+    click.echo(f"{res.path}: {res.revolutions} revolutions, {res.chunks} chunks, {res.compression}, "
+               f"{res.bytes_written} bytes ({res.ratio:.2f} x source)")

@@ -241,3 +241,10 @@ def test_random_corruption_never_crashes(tmp_path):
         # every returned revolution is one of the originals, bit for bit
         for r, ri in enumerate(rec.rev_index):
             np.testing.assert_array_equal(rec.counts([r])[0], sine_counts(32, 1, int(ri)))
+
+
+def test_writer_accepts_zero_revolutions(tmp_path):
+    hdr = header_dict(16, channels=("Z1",))
+    with TdxWriter(tmp_path / "z.tdx", hdr) as w:
+        w.write(np.zeros((0, 16, 1), np.int16))
+    assert read_tdx(tmp_path / "z.tdx").n_revolutions == 0
