@@ -1,0 +1,604 @@
+"""The self-contained HTML report of a loop's work folder, and the paper-beside-ours tables.
+
+:func:`write_report` reads a work folder (docs/plots.md), draws its plots, and writes one
+HTML file that needs nothing else: inline CSS, the plots as base64 PNG, no script, no
+external URL of any kind, so it opens in a browser without network access. Its order:
+summary, the final tables beside the source paper's (blade offsets, Tables 1 and 3;
+reduction per Z transducer, Table 2; the progression, Fig. 7), the plots, each controller
+step (proposal, approval, prediction, result), the identification quality and the run's
+settings.
+
+:func:`final_tables` gives the same tables as plain data (and as text through
+:meth:`FinalTables.format_text`) for ``hhcctl demo`` to print.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hhcctl.errors import InputError
+from hhcctl.harmonic_sets import z_signals
+from hhcctl.workfolder import WorkFolder, read_workfolder
+
+__all__ = ["write_report", "ReportResult", "final_tables", "FinalTables", "PAPER"]
+
+#: The source paper's figures (section 5.2, Tables 1-3, Fig. 7).
+PAPER = {
+    "table1_offsets_deg": [0.31, 0.03, -0.07, 0.33],   # tracking, no thrust compensation
+    "table3_offsets_deg": [0.15, -0.18, -0.18, 0.21],  # with thrust compensation
+    "table2": {  # transducer: (A_1 baseline N, delta A_1P N, reduction %)
+        "Z1": (131.9, -122.0, -92.5),
+        "Z2": (134.0, -121.1, -90.4),
+        "Z3": (135.0, -121.0, -89.6),
+        "Z4": (128.1, -119.1, -93.0),
+    },
+    "test1": {"steps": 4, "final_pct_of_baseline": 8.66, "thrust_change_N": 115.0,
+              "thrust_change_pct": 7.7, "points": "291-294"},
+    "test2": {"steps": 3, "reduction_pct_step1": 87.4, "reduction_pct_final": 94.2,
+              "thrust_change_N": -11.8},
+    "limit_deg": 0.3,
+    "ident_points": 10,
+    "hhc_simulation": {"signal": "Fz", "harmonic": 4, "reduction_pct": 90.0},
+}
+
+
+@dataclass
+class FinalTables:
+    """The run's results beside the paper's.
+
+    Attributes
+    ----------
+    mode : str
+    harmonic : int
+    signals : list of str
+        Signals of the per-signal reduction table.
+    offsets : list of tuple
+        ``(label, paper_table1, paper_table3, ours)`` per control (deg; paper values only
+        in tracking mode, else None), with a last ``("sum", ...)`` row in tracking mode.
+    reduction : list of tuple
+        ``(signal, paper_base, paper_delta, paper_pct, base, final, delta, pct)``; paper
+        values (Table 2) only for Z1..Z4 at 1/rev, else None.
+    progression : list of tuple
+        ``(number, phase_name, mean_amp, reduction_pct, predicted_amp)``.
+    mean_reduction_pct : float
+        Reduction of the mean amplitude, baseline to final step (NaN before a step).
+    thrust_change_N : float or None
+        From the last ``step_result``.
+    final_label : str
+    unit : str
+    """
+
+    mode: str
+    harmonic: int
+    signals: list
+    offsets: list = field(default_factory=list)
+    reduction: list = field(default_factory=list)
+    progression: list = field(default_factory=list)
+    mean_reduction_pct: float = float("nan")
+    thrust_change_N: float | None = None
+    final_label: str = ""
+    unit: str = "N"
+
+    def format_text(self) -> str:
+        """The three tables as plain text, paper beside ours (for a terminal)."""
+        out = []
+        if self.offsets:
+            if self.mode == "tracking":
+                out.append("Blade offsets, deg     paper T1   paper T3   this run")
+                for lab, p1, p3, us in self.offsets:
+                    out.append(f"  {lab:<20}{_f(p1, '+.2f'):>9}{_f(p3, '+.2f'):>11}"
+                               f"{_f(us, '+.3f'):>11}")
+            else:
+                out.append("HHC controls, deg      this run")
+                for lab, _, _, us in self.offsets:
+                    out.append(f"  {lab:<20}{_f(us, '+.3f'):>9}")
+        if self.reduction:
+            out.append(f"{self.harmonic}/rev amplitude, {self.unit}     paper: base   dA   red %"
+                       "   |  this run: base   final   dA   red %")
+            for sg, pb, pd, pp, b, f, d, r in self.reduction:
+                out.append(f"  {sg:<8}{_f(pb, '.1f'):>17}{_f(pd, '.1f'):>8}{_f(pp, '.1f'):>7}"
+                           f"   |{_f(b, '.1f'):>15}{_f(f, '.1f'):>8}{_f(d, '.1f'):>7}"
+                           f"{_f(r, '.1f'):>8}")
+        if self.progression:
+            out.append(f"Progression (mean {self.harmonic}/rev, {self.unit}): paper test 2 "
+                       f"-{PAPER['test2']['reduction_pct_step1']}% after step 1, "
+                       f"-{PAPER['test2']['reduction_pct_final']}% after step 3")
+            for num, name, amp, red, pred in self.progression:
+                if name.startswith("ident"):
+                    continue
+                out.append(f"  point {num:>3}  {name:<10}{_f(amp, '.2f'):>10}"
+                           f"{_f(-red + 0.0 if _finite(red) else None, '+.1f'):>9} %"
+                           + (f"   predicted {_f(pred, '.2f')}" if _finite(pred) else ""))
+        return "\n".join(out)
+
+
+@dataclass
+class ReportResult:
+    """What :func:`write_report` wrote.
+
+    Attributes
+    ----------
+    path : str
+    bytes : int
+    plots : list of str
+        Plot kinds embedded.
+    missing_plots : dict
+        kind -> why it is not in the report (no data yet).
+    steps : int
+        Controller steps reported.
+    tables : FinalTables
+    """
+
+    path: str
+    bytes: int
+    plots: list
+    missing_plots: dict
+    steps: int
+    tables: FinalTables
+
+
+# ------------------------------------------------------------------------------------
+# numbers
+# ------------------------------------------------------------------------------------
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _f(x, fmt: str = ".4g", none: str = "-") -> str:
+    return format(x, fmt) if _finite(x) else none
+
+
+def _gamma_of(controls: dict, mode: str):
+    """The control vector gamma (conventions order) from header controls, or None."""
+    if not isinstance(controls, dict):
+        return None
+    if mode == "tracking":
+        v = controls.get("offsets_deg")
+        return [float(x) for x in v] if isinstance(v, list) and all(_finite(x) for x in v) else None
+    h = controls.get("hhc_deg")
+    if isinstance(h, dict):
+        try:
+            return [float(h.get(str(n), [0.0, 0.0])[k]) for n in range(2, 6) for k in (0, 1)]
+        except (TypeError, ValueError, IndexError):
+            return None
+    return None
+
+
+def _control_labels(mode: str, n: int) -> list[str]:
+    if mode == "tracking":
+        return [f"blade {b} (dtheta_0{b})" for b in range(1, n + 1)]
+    return [f"theta_{k}{cs}" for k in range(2, 6) for cs in "cs"][:n]
+
+
+def _final_gamma(wf: WorkFolder):
+    """What the rig applied at the final step: its recording's controls, else pushed, else
+    the proposal."""
+    fin = wf.final
+    if fin is not None and fin.phase == "step":
+        g = _gamma_of(fin.controls, wf.mode)
+        if g is None and fin.analysis:
+            g = _gamma_of((wf.read_json(fin.analysis) or {}).get("controls", {}), wf.mode)
+        if g is not None:
+            return g
+        k = fin.index
+        g = _gamma_of((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
+        if g is not None:
+            return g
+        prop = wf.read_json(wf.proposals.get(k)) or {}
+        if isinstance(prop.get("gamma_deg"), list):
+            return [float(x) for x in prop["gamma_deg"]]
+    return None
+
+
+def _table_signals(wf: WorkFolder, base) -> list[str]:
+    if wf.mode == "tracking" or wf.harmonic == 1:
+        zs = z_signals(wf.signals) or z_signals(base.signals)
+        if zs:
+            return zs
+    return wf.signals or [s for s in base.signals if base.has(s, wf.harmonic)]
+
+
+def final_tables(workdir) -> FinalTables:
+    """The run's final tables beside the source paper's.
+
+    Parameters
+    ----------
+    workdir : str, Path or WorkFolder
+
+    Returns
+    -------
+    FinalTables
+
+    Raises
+    ------
+    InputError
+        Not a work folder, or its recordings/analyses cannot be read.
+    """
+    wf = workdir if isinstance(workdir, WorkFolder) else read_workfolder(workdir)
+    n = wf.harmonic
+    ft = FinalTables(mode=wf.mode, harmonic=n, signals=[])
+    fin = wf.final
+    if fin is not None and fin.phase == "step":
+        ft.final_label = fin.name
+    g = _final_gamma(wf)
+    if g is not None:
+        labels = _control_labels(wf.mode, len(g))
+        if wf.mode == "tracking":
+            p1, p3 = PAPER["table1_offsets_deg"], PAPER["table3_offsets_deg"]
+            for b, (lab, v) in enumerate(zip(labels, g)):
+                ft.offsets.append((lab, p1[b] if b < 4 else None, p3[b] if b < 4 else None, v))
+            ft.offsets.append(("sum", round(sum(p1), 2), round(sum(p3), 2), float(sum(g))))
+        else:
+            ft.offsets = [(lab, None, None, v) for lab, v in zip(labels, g)]
+    base = wf.baseline
+    if base is not None:
+        bset = wf.harmonics_of(base, n, wf.signals or None)
+        sigs = _table_signals(wf, bset)
+        ft.signals = sigs
+        units = {bset.units.get(s, "") for s in sigs}
+        ft.unit = units.pop() if len(units) == 1 else "load units"
+        fset = wf.harmonics_of(fin, n, wf.signals or None) if fin is not None and fin.phase == "step" else None
+        paper = PAPER["table2"] if n == 1 else {}
+        for s in sigs:
+            b = bset.amp(s, n)
+            f = fset.amp(s, n) if fset is not None else None
+            d = f - b if f is not None else None
+            r = 100.0 * d / b if f is not None and b > 0 else None
+            pb, pd, pp = paper.get(s, (None, None, None))
+            ft.reduction.append((s, pb, pd, pp, b, f, d, r))
+        amps = []
+        for p in wf.points:
+            hs = wf.harmonics_of(p, n, wf.signals or None)
+            amps.append(float(np.mean([hs.amp(s, n) for s in sigs])))
+        b0 = amps[base.number - 1]
+        for p, a in zip(wf.points, amps):
+            red = 100.0 * (1 - a / b0) if b0 > 0 else float("nan")
+            pred = float("nan")
+            if p.phase == "step":
+                prop = wf.read_json(wf.proposals.get(p.index)) or {}
+                pa = (prop.get("predicted") or {}).get("amplitudes") or {}
+                vals = [pa.get(s) for s in sigs]
+                if vals and all(_finite(v) for v in vals):
+                    pred = float(np.mean(vals))
+            ft.progression.append((p.number, p.name, a, red, pred))
+        if fset is not None:
+            ft.mean_reduction_pct = ft.progression[fin.number - 1][3]
+    if wf.results:
+        last = wf.results[max(wf.results)]
+        if _finite(last.get("thrust_change_N")):
+            ft.thrust_change_N = float(last["thrust_change_N"])
+    return ft
+
+
+# ------------------------------------------------------------------------------------
+# HTML
+# ------------------------------------------------------------------------------------
+_CSS = """
+body { font-family: "DejaVu Sans", Arial, sans-serif; margin: 24px 32px; color: #111;
+       background: #fff; font-size: 14px; }
+h1 { font-size: 22px; margin: 0 0 6px 0; }
+h2 { font-size: 17px; margin: 26px 0 8px 0; border-bottom: 1px solid #999; padding-bottom: 3px; }
+h3 { font-size: 15px; margin: 16px 0 6px 0; }
+p.summary { font-size: 15px; margin: 4px 0 12px 0; }
+table { border-collapse: collapse; margin: 6px 0 12px 0; }
+th, td { border: 1px solid #888; padding: 3px 9px; text-align: right; }
+th { background: #e4e4e4; }
+td.l, th.l { text-align: left; }
+th.paper, td.paper { background: #f3f3f3; }
+.plots { display: flex; flex-wrap: wrap; gap: 12px; }
+figure { margin: 0; border: 1px solid #ccc; padding: 6px; }
+figure img { width: 560px; max-width: 100%; height: auto; display: block; }
+figcaption { font-size: 12px; color: #333; margin-top: 4px; max-width: 560px; }
+.ok { font-weight: bold; }
+.bad { font-weight: bold; text-decoration: underline; }
+code { font-size: 12px; }
+"""
+
+
+def _e(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _table(headers, rows, left_cols=(0,), paper_cols=(), cls="") -> str:
+    def cell(tag, j, v):
+        c = []
+        if j in left_cols:
+            c.append("l")
+        if j in paper_cols:
+            c.append("paper")
+        a = f' class="{" ".join(c)}"' if c else ""
+        return f"<{tag}{a}>{v}</{tag}>"
+
+    h = "".join(cell("th", j, _e(x)) for j, x in enumerate(headers))
+    body = "".join("<tr>" + "".join(cell("td", j, _e(v)) for j, v in enumerate(r)) + "</tr>"
+                   for r in rows)
+    c = f' class="{cls}"' if cls else ""
+    return f"<table{c}><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _plain(v, depth=0) -> str:
+    """A JSON value as a short line."""
+    if isinstance(v, float):
+        return _f(v, ".5g", "null")
+    if isinstance(v, dict):
+        if depth >= 1:
+            return "{" + ", ".join(f"{k}: {_plain(x, depth + 1)}" for k, x in v.items()) + "}"
+        return ", ".join(f"{k}: {_plain(x, depth + 1)}" for k, x in v.items())
+    if isinstance(v, list):
+        items = [_plain(x, depth + 1) for x in v[:24]]
+        return "[" + ", ".join(items) + (", ..." if len(v) > 24 else "") + "]"
+    return str(v)
+
+
+def _offsets_html(ft: FinalTables) -> str:
+    if not ft.offsets:
+        return "<p>No controller step applied yet.</p>"
+    if ft.mode == "tracking":
+        rows = [(lab, _f(p1, "+.2f"), _f(p3, "+.2f"), _f(us, "+.3f"))
+                for lab, p1, p3, us in ft.offsets]
+        return _table(["control", "paper Table 1, deg", "paper Table 3, deg (thrust comp.)",
+                       f"this run ({ft.final_label}), deg"], rows, paper_cols=(1, 2))
+    rows = [(lab, _f(us, "+.3f")) for lab, _, _, us in ft.offsets]
+    return _table(["control", f"this run ({ft.final_label}), deg"], rows)
+
+
+def _reduction_html(ft: FinalTables) -> str:
+    if not ft.reduction:
+        return "<p>No baseline recording yet.</p>"
+    n, u = ft.harmonic, ft.unit
+    rows = [(s, _f(pb, ".1f"), _f(pd, ".1f"), _f(pp, ".1f"), _f(b, ".2f"), _f(f, ".2f"),
+             _f(d, ".2f"), _f(r, ".1f")) for s, pb, pd, pp, b, f, d, r in ft.reduction]
+    base = [r[4] for r in ft.reduction]
+    fin = [r[5] for r in ft.reduction]
+    if all(_finite(x) for x in base + fin) and base:
+        mb, mf = float(np.mean(base)), float(np.mean(fin))
+        pb = [r[1] for r in ft.reduction]
+        pd = [r[2] for r in ft.reduction]
+        pm = (float(np.mean(pb)), float(np.mean(pd))) if all(_finite(x) for x in pb + pd) else None
+        rows.append(("mean", _f(pm and pm[0], ".1f"), _f(pm and pm[1], ".1f"),
+                     _f(pm and 100 * pm[1] / pm[0], ".1f"), _f(mb, ".2f"), _f(mf, ".2f"),
+                     _f(mf - mb, ".2f"), _f(100 * (mf - mb) / mb if mb > 0 else None, ".1f")))
+    paper_note = ("" if n == 1 else
+                  f"<p>The paper's Table 2 is for 1/rev Z forces; its HHC simulation (section "
+                  f"3.2, Fig. 2) reduced Fz 4/rev by {PAPER['hhc_simulation']['reduction_pct']:.0f} %.</p>")
+    return _table(["signal", f"paper A_1 baseline, {u}", f"paper dA_1P, {u}", "paper red., %",
+                   f"A_{n} baseline, {u}", f"A_{n} final, {u}", f"dA_{n}, {u}", "red., %"],
+                  rows, paper_cols=(1, 2, 3)) + paper_note
+
+
+def _progression_html(ft: FinalTables) -> str:
+    if not ft.progression:
+        return "<p>No data point yet.</p>"
+    rows = [(num, name, _f(a, ".2f"), _f(-r + 0.0 if _finite(r) else None, "+.1f"), _f(p, ".2f"))
+            for num, name, a, r, p in ft.progression]
+    p2 = PAPER["test2"]
+    p1 = PAPER["test1"]
+    note = (f"<p>Paper (section 5.2, Fig. 7): first test {p1['steps']} steps to "
+            f"{p1['final_pct_of_baseline']} % of the baseline (data points {p1['points']}, "
+            f"thrust +{p1['thrust_change_N']:.0f} N, {p1['thrust_change_pct']} %); second test "
+            f"with thrust compensation -{p2['reduction_pct_step1']} % after step 1 and "
+            f"-{p2['reduction_pct_final']} % after step {p2['steps']}, thrust "
+            f"{p2['thrust_change_N']:+.1f} N.</p>")
+    return note + _table(["point no.", "phase", f"mean A_{ft.harmonic}, {ft.unit}",
+                          "change vs baseline, %", f"predicted, {ft.unit}"], rows, left_cols=(1,))
+
+
+def _steps_html(wf: WorkFolder) -> str:
+    ks = wf.steps_numbers()
+    if not ks:
+        return "<p>No controller step yet.</p>"
+    rows, details = [], []
+    for k in ks:
+        prop_path = wf.proposals.get(k)
+        prop = wf.read_json(prop_path) or {}
+        pred = prop.get("predicted") or {}
+        appr = wf.approvals.get(k)
+        if appr is None:
+            a = "-"
+        else:
+            a = ("approved" if appr.get("approved") else "REFUSED") + \
+                (" (auto)" if appr.get("auto") else f" by {appr.get('operator', '?')}")
+        res = wf.results.get(k) or {}
+        push = wf.pushed.get(k)
+        gamma = prop.get("gamma_deg")
+        g = ", ".join(_f(x, "+.3f") for x in gamma) if isinstance(gamma, list) else "-"
+        thrust_pred = (prop.get("thrust") or {}).get("predicted_change_N")
+        rows.append((k, g, _f(pred.get("reduction_pct", res.get("predicted_reduction_pct")), ".1f"),
+                     a, "yes" if push else "no", _f(res.get("mean_amp"), ".2f"),
+                     _f(res.get("reduction_pct"), ".1f"), _f(thrust_pred, "+.1f"),
+                     _f(res.get("thrust_change_N"), "+.1f")))
+        if prop:
+            integ = "not checked"
+            try:
+                from hhcctl.pipelines.proposal import canonical_sha256
+                ok = (prop.get("integrity") or {}).get("sha256") == canonical_sha256(prop)
+                integ = "verified" if ok else "MISMATCH (changed after it was written)"
+            except Exception:  # noqa: BLE001 - a report shows what it can
+                pass
+            solver = prop.get("solver") or {}
+            lim = prop.get("limits") or {}
+            items = [
+                ("file", Path(prop_path).name if prop_path else "-"),
+                ("integrity", integ),
+                ("controls", ", ".join(f"{lab} {_f(v, '+.3f')} (was {_f(pv, '+.3f')})"
+                                       for lab, v, pv in zip(prop.get("labels") or [],
+                                                             prop.get("gamma_deg") or [],
+                                                             prop.get("gamma_prev_deg") or []))
+                 or "-"),
+                ("limits", _plain(lim) if lim else "-"),
+                ("active constraints", ", ".join(map(str, prop.get("active_constraints") or []))
+                 or "none"),
+                ("predicted amplitudes", _plain(pred.get("amplitudes") or {}) or "-"),
+                ("solver", _plain(solver) if solver else "-"),
+            ]
+            if push and push.get("command_id"):
+                items.append(("pushed as", str(push.get("command_id"))))
+            details.append(f"<h3>Step {k}</h3>" + _table(["", ""], items, left_cols=(0, 1)))
+    table = _table(["step", "proposal gamma, deg", "predicted red., %", "approval", "pushed",
+                    "measured mean amp", "measured red., %", "predicted thrust dF, N",
+                    "thrust dF, N"], rows, left_cols=(1, 3))
+    return table + "".join(details)
+
+
+def _ident_html(wf: WorkFolder) -> str:
+    out = []
+    q = dict(wf.quality)
+    tpath = wf.tmatrix
+    if tpath and Path(tpath).is_file():
+        from hhcctl.plot_sources import read_tmatrix_doc
+
+        try:
+            d = read_tmatrix_doc(tpath)
+            q = {**d["quality"], **q}
+            n_pop = sum(d["populated"])
+            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(d['rows'])} rows x "
+                       f"{len(d['columns'])} columns, {n_pop} populated; "
+                       f"{len(wf.idents)} identification points.</p>")
+        except InputError as exc:
+            out.append(f"<p class=\"bad\">T file unreadable: {_e(exc)}</p>")
+    else:
+        out.append("<p>No T identified yet.</p>")
+    if q:
+        out.append(_table(["quality figure", "value"], [(k, _plain(v)) for k, v in q.items()],
+                          left_cols=(0, 1)))
+    return "".join(out)
+
+
+def _summary(wf: WorkFolder, ft: FinalTables) -> str:
+    run = wf.run
+    parts = [f"mode <b>{_e(wf.mode)}</b>"]
+    if run.get("scenario"):
+        parts.append(f"scenario <b>{_e(run['scenario'])}</b>")
+    if _finite(run.get("limit_deg")):
+        parts.append(f"limit {run['limit_deg']:g} deg")
+    parts.append(f"{len(wf.idents)} identification points, {len(wf.steps)} controller steps")
+    if _finite(ft.mean_reduction_pct):
+        parts.append(f"mean {ft.harmonic}/rev of {', '.join(ft.signals)} reduced by "
+                     f"<b>{ft.mean_reduction_pct:.1f} %</b>")
+    if ft.thrust_change_N is not None:
+        parts.append(f"thrust change {ft.thrust_change_N:+.1f} N")
+    if run.get("auto_approve"):
+        parts.append("closed loop (auto-approved)")
+    stop = wf.stop
+    line = "; ".join(parts) + "."
+    if stop:
+        line += (f" Stopped: <b>{_e(stop.get('reason', '?'))}</b>"
+                 + (f" ({_e(stop.get('message'))})" if stop.get("message") else "") + ".")
+    else:
+        line += " No stop event in the journal (run in progress or interrupted)."
+    return f'<p class="summary">{line}</p>'
+
+
+_CAPTIONS = {
+    "imbalance": "Imbalance plot (paper Fig. 6): n/rev cosine and sine of each Z transducer, "
+                 "baseline and final step; dashed: fitted rotating imbalance.",
+    "progression": "Progression (paper Fig. 7): mean n/rev amplitude per data point; squares "
+                   "baseline, circles identification, triangles controller steps, open "
+                   "triangles predicted.",
+    "harmonics": "Harmonic bars (paper Fig. 2): baseline against the final step, per load.",
+    "tmatrix": "Transfer matrix T and the standard error of each entry.",
+    "clock": "Clock chart: the n/rev vector of each signal per step (B = baseline).",
+}
+
+
+def write_report(workdir, out_html) -> ReportResult:
+    """Write the self-contained HTML report of a loop work folder.
+
+    Parameters
+    ----------
+    workdir : str or Path
+        The loop's work folder.
+    out_html : str or Path
+        The HTML file to write (atomically).
+
+    Returns
+    -------
+    ReportResult
+
+    Raises
+    ------
+    InputError, FormatError
+        Not a work folder, an unreadable journal or analysis, a bad output path.
+    """
+    from hhcctl.plot_sources import draw_all
+
+    out = Path(out_html)
+    if not out.parent.is_dir():
+        raise InputError("the output folder does not exist", str(out))
+    if out.is_dir():
+        raise InputError("is a directory, not an HTML file", str(out))
+    wf = read_workfolder(workdir)
+    ft = final_tables(wf)
+
+    figs, missing = [], {}
+    with tempfile.TemporaryDirectory(prefix="hhcctl-report-") as tmp:
+        results: dict = {}
+        draw_all(wf, out_dir=tmp, fmt="png", results=results)
+        for kind, res in results.items():
+            if isinstance(res, str):
+                missing[kind] = res
+                continue
+            data = base64.b64encode(Path(res.paths[0]).read_bytes()).decode("ascii")
+            figs.append((kind, data))
+
+    title = f"hhcctl loop report: {Path(wf.path).name}"
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{_e(title)}</h1>",
+        f"<p>Work folder <code>{_e(wf.path)}</code>, started {_e(wf.run.get('started_utc', '-'))}.</p>",
+        _summary(wf, ft),
+        '<h2 id="offsets">Blade offsets (paper Tables 1 and 3 beside this run)</h2>'
+        if wf.mode == "tracking" else '<h2 id="offsets">Final controls</h2>',
+        _offsets_html(ft),
+        f'<h2 id="reduction">Reduction of the {ft.harmonic}/rev amplitudes per signal '
+        f'(paper Table 2 beside this run)</h2>',
+        _reduction_html(ft),
+        '<h2 id="plots">Plots</h2><div class="plots">',
+    ]
+    for kind, data in figs:
+        parts.append(f'<figure id="plot-{kind}"><img alt="{kind} plot" '
+                     f'src="data:image/png;base64,{data}"><figcaption>{_e(_CAPTIONS[kind])}'
+                     "</figcaption></figure>")
+    parts.append("</div>")
+    if missing:
+        parts.append("<p>Not drawn yet: " + "; ".join(f"{_e(k)} ({_e(v)})" for k, v in missing.items())
+                     + "</p>")
+    parts += [
+        f'<h2 id="progression">Progression (paper Fig. 7)</h2>',
+        _progression_html(ft),
+        '<h2 id="steps">Controller steps: proposal, approval, prediction, result</h2>',
+        _steps_html(wf),
+        '<h2 id="identification">Identification and T quality</h2>',
+        _ident_html(wf),
+        '<h2 id="settings">Run settings</h2>',
+        _table(["setting", "value"], [(k, _plain(v)) for k, v in wf.run.items()],
+               left_cols=(0, 1)) if wf.run else "<p>No run.json.</p>",
+    ]
+    if wf.skipped_lines:
+        parts.append(f"<p>{wf.skipped_lines} truncated journal line left out.</p>")
+    parts.append("</body></html>\n")
+    text = "\n".join(parts)
+    data = text.encode("utf-8")
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, out)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return ReportResult(path=str(out), bytes=len(data), plots=[k for k, _ in figs],
+                        missing_plots=missing, steps=len(wf.steps_numbers()), tables=ft)
