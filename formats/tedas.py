@@ -492,11 +492,11 @@ class TdxWriter:
             period_ns = np.full(R, self._nominal_period)
         period_ns = np.broadcast_to(np.asarray(period_ns, dtype=np.int64), (R,))
         if t_pulse_ns is None:
-            t_pulse_ns = self._next_t + np.concatenate(([0], np.cumsum(period_ns)[:-1]))
+            t_pulse_ns = self._next_t + np.concatenate(([0], np.cumsum(period_ns)[:-1]))[:R]
         blocks["rev_index"] = rev_index
         blocks["t_pulse_ns"] = t_pulse_ns
         blocks["period_ns"] = period_ns
-        sat = ((counts == -32768) | (counts == 32767)).reshape(R, -1).any(axis=1)
+        sat = ((counts == -32768) | (counts == 32767)).any(axis=(1, 2))
         st = np.zeros(R, np.uint16) if status is None else np.asarray(status, np.uint16).copy()
         st[sat] |= STATUS_OVERRANGE
         blocks["status"] = st
