@@ -17,7 +17,8 @@ from hhcctl.errors import FormatError, InputError
 from hhcctl.harmonic_sets import HarmonicSet, load_harmonics, z_signals
 from hhcctl.workfolder import PHASES, WorkFolder, is_workfolder, read_workfolder
 
-__all__ = ["draw", "draw_all", "plot_data", "read_tmatrix_doc", "KIND_NAMES", "ALL_FILES"]
+__all__ = ["draw", "draw_all", "plot_data", "read_tmatrix_doc", "predicted_mean", "KIND_NAMES",
+           "ALL_FILES"]
 
 KIND_NAMES = ("imbalance", "progression", "harmonics", "tmatrix", "clock")
 #: Files :func:`draw_all` writes, by kind.
@@ -178,6 +179,9 @@ def _imbalance(inputs, wf, harmonic, signals, hub, phases):
         sets = [wf.harmonics_of(p, harmonic, signals) for p in pts]
     else:
         sets = _sets(inputs, harmonic, signals)
+    if not signals and not z_signals(sets[0].signals):
+        raise InputError("no Z transducers (Z1, Z2, ...) for the imbalance plot; name the "
+                         "transducers with --signals", sets[0].file)
     sigs = _pick(sets[0], signals, harmonic)
     c = np.array([[hs.cs(sg, harmonic)[0] for sg in sigs] for hs in sets])
     s = np.array([[hs.cs(sg, harmonic)[1] for sg in sigs] for hs in sets])
@@ -186,11 +190,15 @@ def _imbalance(inputs, wf, harmonic, signals, hub, phases):
                 harmonic=harmonic, unit=_unit(sets[0], sigs))
 
 
-def _predicted_mean(wf: WorkFolder, step: int, sigs) -> float:
-    doc = wf.read_json(wf.proposals.get(step))
-    amps = ((doc or {}).get("predicted") or {}).get("amplitudes") or {}
-    vals = [amps.get(sg) for sg in sigs]
-    if vals and all(isinstance(v, (int, float)) for v in vals):
+def predicted_mean(proposal: dict | None, sigs, harmonic: int) -> float:
+    """Mean predicted amplitude of ``sigs`` from a proposal document (NaN if it lacks one).
+
+    ``predicted.amplitudes`` is keyed by signal, or by ``"<signal>.<n>"`` when the T
+    matrix spans several orders (docs/controller.md).
+    """
+    amps = ((proposal or {}).get("predicted") or {}).get("amplitudes") or {}
+    vals = [amps.get(sg, amps.get(f"{sg}.{harmonic}")) for sg in sigs]
+    if vals and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
         return float(np.mean(vals))
     return float("nan")
 
@@ -216,8 +224,8 @@ def _progression(inputs, wf, harmonic, signals, hub, phases):
     amp = np.array([np.mean([hs.amp(sg, harmonic) for sg in sigs]) for hs in sets])
     pred = None
     if wf is not None:
-        pred = np.array([_predicted_mean(wf, p.index, sigs) if p.phase == "step" else np.nan
-                         for p in wf.points])
+        pred = np.array([predicted_mean(wf.read_json(wf.proposals.get(p.index)), sigs, harmonic)
+                         if p.phase == "step" else np.nan for p in wf.points])
     return dict(amp=amp, phase=phase, numbers=numbers, predicted=pred, harmonic=harmonic,
                 signals=sigs, unit=_unit(sets[0], sigs))
 

@@ -222,6 +222,8 @@ def final_tables(workdir) -> FinalTables:
     InputError
         Not a work folder, or its recordings/analyses cannot be read.
     """
+    from hhcctl.plot_sources import predicted_mean
+
     wf = workdir if isinstance(workdir, WorkFolder) else read_workfolder(workdir)
     n = wf.harmonic
     ft = FinalTables(mode=wf.mode, harmonic=n, signals=[])
@@ -261,13 +263,8 @@ def final_tables(workdir) -> FinalTables:
         b0 = amps[base.number - 1]
         for p, a in zip(wf.points, amps):
             red = 100.0 * (1 - a / b0) if b0 > 0 else float("nan")
-            pred = float("nan")
-            if p.phase == "step":
-                prop = wf.read_json(wf.proposals.get(p.index)) or {}
-                pa = (prop.get("predicted") or {}).get("amplitudes") or {}
-                vals = [pa.get(s) for s in sigs]
-                if vals and all(_finite(v) for v in vals):
-                    pred = float(np.mean(vals))
+            pred = (predicted_mean(wf.read_json(wf.proposals.get(p.index)), sigs, n)
+                    if p.phase == "step" else float("nan"))
             ft.progression.append((p.number, p.name, a, red, pred))
         if fset is not None:
             ft.mean_reduction_pct = ft.progression[fin.number - 1][3]
@@ -442,7 +439,7 @@ def _steps_html(wf: WorkFolder) -> str:
             if push and push.get("command_id"):
                 items.append(("pushed as", str(push.get("command_id"))))
             details.append(f"<h3>Step {k}</h3>" + _table(["", ""], items, left_cols=(0, 1)))
-    table = _table(["step", "proposal gamma, deg", "predicted red., %", "approval", "pushed",
+    table = _table(["step", "proposal gamma, deg", "predicted red. vs current, %", "approval", "pushed",
                     "measured mean amp", "measured red., %", "predicted thrust dF, N",
                     "thrust dF, N"], rows, left_cols=(1, 3))
     return table + "".join(details)

@@ -14,7 +14,7 @@ from PIL import Image
 from hhcctl.cli import cli
 from hhcctl.report import PAPER, final_tables, write_report
 
-from workfolder_fakes import ZS, make_workfolder
+from workfolder_fakes import ZS, make_hhc_workfolder, make_workfolder
 
 CHROMIUM = "/usr/bin/chromium"
 
@@ -75,6 +75,20 @@ def test_report_of_a_folder_before_any_step(tmp_path):
     assert res.steps == 0 and set(res.missing_plots) == {"harmonics", "tmatrix"}
     assert "No controller step yet" in doc and "No T identified yet" in doc
     assert "run in progress or interrupted" in doc
+
+
+def test_hhc_folder_tables_and_report(tmp_path):
+    root, amps, g_last = make_hhc_workfolder(tmp_path / "hhc")
+    ft = final_tables(root)
+    assert ft.harmonic == 4 and [r[0] for r in ft.reduction] == ["Fz", "Mx"]
+    assert all(r[1] is None for r in ft.reduction)            # no paper Table 2 at 4/rev
+    np.testing.assert_allclose([r[7] for r in ft.reduction], 100 * (amps[-1] - amps[0]) / amps[0])
+    assert [r[0] for r in ft.offsets][:2] == ["theta_2c", "theta_2s"]
+    np.testing.assert_allclose([r[3] for r in ft.offsets], g_last)
+    res = write_report(root, tmp_path / "hhc.html")
+    doc = (tmp_path / "hhc.html").read_text()
+    assert "Final controls" in doc and "reduced Fz 4/rev by 90" in doc
+    assert "harmonics" in res.plots and "imbalance" in res.missing_plots  # no Z transducers
 
 
 def test_report_cli(tmp_path, report):

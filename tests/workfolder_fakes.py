@@ -34,10 +34,10 @@ def pattern(amps, rho_deg, az=AZ):
 
 
 def write_recording(path, c, s, *, az=AZ, names=ZS, controls=None, test_point="TP1",
-                    noise=0.3, seed=0, dc=200.0):
-    """A .tdx recording whose channels carry the given 1/rev coefficients."""
+                    noise=0.3, seed=0, dc=200.0, order=1):
+    """A .tdx recording whose channels carry the given n/rev coefficients (n = order)."""
     rng = np.random.default_rng(seed)
-    psi = 2 * np.pi * np.arange(S) / S
+    psi = order * 2 * np.pi * np.arange(S) / S
     x = (dc + np.asarray(c)[None, :] * np.cos(psi)[:, None]
          + np.asarray(s)[None, :] * np.sin(psi)[:, None])
     x = np.broadcast_to(x, (R, S, len(names))) + rng.normal(0, noise, (R, S, len(names)))
@@ -153,3 +153,30 @@ def make_workfolder(root, *, steps=3, idents=10, with_t=True, stop=True, truncat
     truth = {k: (np.asarray(v) if k in ("c", "s") else v) for k, v in truth.items()}
     truth["amp"] = np.hypot(truth["c"], truth["s"])
     return root, truth
+
+
+def make_hhc_workfolder(root, factors=(1.0, 0.3, 0.1)):
+    """A small HHC-mode folder: 4/rev of "Fz" and "Mx" channels, baseline and steps."""
+    root = Path(root)
+    for sub in ("recordings", "analysis"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    sigs = ["Fz", "Mx"]
+    (root / "run.json").write_text(json.dumps({"mode": "hhc", "scenario": "hart2-forward-flight",
+                                               "limit_deg": 0.2, "signals": sigs, "harmonic": 4}))
+    events, amps = [], []
+    for k, f in enumerate(factors):
+        phase = "baseline" if k == 0 else "step"
+        g = [0.01 * k * (j + 1) for j in range(8)]
+        ctr = {"hhc_deg": {str(n): [g[2 * (n - 2)], g[2 * (n - 2) + 1]] for n in range(2, 6)}}
+        name = f"{phase}-{k:02d}"
+        rec = write_recording(root / "recordings" / f"{name}.tdx", [60 * f, 30 * f],
+                              [80 * f, -40 * f], names=sigs, az=[0.0, 0.0], controls=ctr,
+                              order=4, seed=k)
+        doc = analyze(rec, harmonics=[4], interference=False).to_json()
+        (root / "analysis" / f"{name}.json").write_text(json.dumps(doc))
+        events.append({"event": "recording", "phase": phase, "index": k, "t_utc": "t",
+                       "path": f"recordings/{name}.tdx", "analysis": f"analysis/{name}.json",
+                       "controls": ctr})
+        amps.append([doc["harmonics"][sg]["4"]["amp"] for sg in sigs])
+    (root / "journal.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    return root, np.asarray(amps), g
