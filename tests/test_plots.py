@@ -144,6 +144,26 @@ def test_harmonic_bars_two_recordings(tmp_path, wf):
     np.testing.assert_allclose(r2.reduction_pct, [90, 50])
 
 
+def test_harmonic_bars_of_hub_loads(tmp_path):
+    r = 0.13
+    az = np.deg2rad(AZ)
+    cal = [[0.1, -0.1, 0.1, -0.1], [0.05, 0.05, -0.05, -0.05], [1, 1, 1, 1],
+           list(r * np.sin(az)), list(-r * np.cos(az)), [0, 0, 0, 0]]
+    bal = {"loads": ["Fx", "Fy", "Fz", "Mx", "My", "Mz"], "transducers": ZS, "calibration": cal}
+    recs, fz = [], []
+    for k, f in enumerate((1.0, 0.1)):
+        c, s = pattern(BASE_AMP * f, 20.0)
+        c = c + 30 * f  # a common 1/rev part so that Fz has a 1/rev
+        fz.append(np.hypot(c.sum(), s.sum()))
+        recs.append(write_recording(tmp_path / f"r{k}.tdx", c, s, balance=bal, seed=k))
+    res = draw("harmonics", recs, tmp_path / "h.png", hub=True)
+    assert res.signals == ["Fx", "Fy", "Fz", "Mx", "My"]
+    for arr, rec in zip((res.baseline, res.controlled), recs):
+        ref = analyze(rec, harmonics=[1], hub=True, interference=False)
+        np.testing.assert_allclose(arr, [ref.amplitude(sg, 1) for sg in res.signals])
+    np.testing.assert_allclose([res.baseline[2], res.controlled[2]], fz, rtol=0.01)  # Fz = sum Z
+
+
 # -- T matrix ---------------------------------------------------------------------
 def test_tmatrix_project_schema_drops_unpopulated_columns(tmp_path, wf):
     root, truth = wf

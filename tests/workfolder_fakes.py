@@ -34,7 +34,7 @@ def pattern(amps, rho_deg, az=AZ):
 
 
 def write_recording(path, c, s, *, az=AZ, names=ZS, controls=None, test_point="TP1",
-                    noise=0.3, seed=0, dc=200.0, order=1):
+                    noise=0.3, seed=0, dc=200.0, order=1, balance=None):
     """A .tdx recording whose channels carry the given n/rev coefficients (n = order)."""
     rng = np.random.default_rng(seed)
     psi = order * 2 * np.pi * np.arange(S) / S
@@ -50,6 +50,8 @@ def write_recording(path, c, s, *, az=AZ, names=ZS, controls=None, test_point="T
         "controls": controls or {"theta0_deg": 6.0, "offsets_deg": [0.0, 0.0, 0.0, 0.0],
                                  "thrust_compensation": True},
     }
+    if balance is not None:
+        header["balance"] = balance
     counts = np.clip(np.round(x / SCALE), -32767, 32766).astype(np.int16)
     write_tdx(path, header, counts)
     return Path(path)
