@@ -1,0 +1,112 @@
+"""Commands ``loop`` and ``demo``: the semi-closed loop against a rig."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+__all__ = ["loop_cmd", "demo_cmd"]
+
+
+def _printer(kind, text, **_):
+    if kind == "proposal":
+        click.echo("")
+    click.echo(text if kind != "unsteady" else f"  note: {text}")
+
+
+@click.command("loop")
+@click.option("--rig", "rig", help="The rig, HOST:PORT.")
+@click.option("--key", "key", type=click.Path(dir_okay=False), help="The pre-shared key file.")
+@click.option("--mode", type=click.Choice(["tracking", "hhc"]), help="Control mode.")
+@click.option("--limit", type=float, help="Actuator limit delta, deg (per blade / per harmonic).")
+@click.option("--ident-points", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Random identification points.")
+@click.option("--steps", type=click.IntRange(min=0), default=3, show_default=True,
+              help="Controller steps at most.")
+@click.option("--target", "target", type=float, help="Stop once the reduction reaches PCT %.")
+@click.option("--workdir", type=click.Path(file_okay=False), default=None,
+              help="Work folder (a fresh one under the current directory by default).")
+@click.option("--auto-approve", is_flag=True, help="Closed loop: approve every proposal.")
+@click.option("--operator", default="operator", show_default=True, help="Who approves (journaled).")
+@click.option("--signals", help="Load signals (default Z1..Z4 tracking, Fz,Mx,My HHC).")
+@click.option("--harmonic", type=click.IntRange(min=1), help="Controlled order n (1 tracking, 4 HHC).")
+@click.option("--revs", type=click.IntRange(min=8), default=32, show_default=True,
+              help="Revolutions per recording.")
+@click.option("--thrust", type=click.Choice(["hold", "free"]), default="hold", show_default=True)
+@click.option("--thrust-compensation", is_flag=True, help="Feed-forward collective correction.")
+@click.option("--constraint", type=click.Choice(["l1", "circle", "box"]), default="l1", show_default=True)
+@click.option("--solver", help="Controller backend (hhcctl solve --list-solvers).")
+@click.option("--update-t", "update_t", is_flag=True, help="Re-identify T with every step's point.")
+@click.option("--seed", type=int, help="Seed of the identification schedule.")
+@click.option("--resume", "resume", type=click.Path(file_okay=False, exists=True),
+              help="Continue the run journaled in this work folder.")
+def loop_cmd(rig, key, mode, limit, ident_points, steps, target, workdir, auto_approve, operator,
+             signals, harmonic, revs, thrust, thrust_compensation, constraint, solver, update_t,
+             seed, resume):
+    """Run the paper's sequence against a rig: baseline, identification, controller steps.
+
+    Each proposal is shown and asked for (semi-closed loop) unless --auto-approve.
+    Everything is kept in the work folder; --resume DIR continues after a crash without
+    repeating or skipping a step.
+    """
+    import time
+
+    from hhcctl.errors import InputError
+    from hhcctl.loop import LoopSettings, run_loop
+
+    if resume:
+        settings = LoopSettings(rig=rig or "", key=key or "", mode=mode or "tracking",
+                                limit=limit or 1.0, workdir=resume)
+    else:
+        missing = [n for n, v in (("--rig", rig), ("--key", key), ("--mode", mode), ("--limit", limit))
+                   if v is None]
+        if missing:
+            raise InputError(f"loop needs {', '.join(missing)} (or --resume DIR)")
+        wd = workdir or time.strftime("hhcctl-run-%Y%m%d-%H%M%S")
+        settings = LoopSettings(
+            rig=rig, key=key, mode=mode, limit=limit, workdir=wd, ident_points=ident_points,
+            steps=steps, target_pct=target, auto_approve=auto_approve, operator=operator,
+            signals=[s.strip() for s in signals.split(",")] if signals else None,
+            harmonic=harmonic, revs=revs, thrust=thrust, thrust_compensation=thrust_compensation,
+            constraint=constraint, solver=solver, update_tmatrix=update_t, seed=seed)
+        if auto_approve:
+            click.echo("closed loop: every proposal will be applied without asking (--auto-approve)")
+    confirm = None if auto_approve else (lambda text: click.confirm("Apply to rig?", default=False))
+    res = run_loop(settings, resume=bool(resume), on_event=_printer, confirm=confirm)
+    click.echo(f"work folder: {res.workdir}")
+    click.echo(f"stopped: {res.stop_reason}: {res.message}")
+    if res.stop_reason == "fault":
+        sys.exit(1)
+
+
+@click.command("demo")
+@click.option("--workdir", type=click.Path(file_okay=False), default=None,
+              help="Work folder (a fresh one under the current directory by default).")
+@click.option("--hhc", is_flag=True, help="The HHC demo (hart2-forward-flight, 4/rev) instead of tracking.")
+@click.option("--speed", type=click.FloatRange(min=1.0), default=1000.0, show_default=True,
+              help="Emulator speed over real time (as fast as the plant allows, up to this).")
+@click.option("--seed", type=int, default=None, help="Plant noise and schedule seed.")
+@click.option("--no-plots", is_flag=True, help="Skip the plots and the report.")
+def demo_cmd(workdir, hhc, speed, seed, no_plots):
+    """Run the source paper's test end to end on an in-process emulated META rig.
+
+    Starts the emulator on loopback with a fresh key, runs the loop with thrust
+    compensation and automatic approval, and prints the paper's tables beside ours.
+    Exit code 1 if the paper's result was not reached.
+    """
+    from hhcctl.demo import run_demo
+
+    res = run_demo(workdir, hhc=hhc, speed=speed, seed=seed, on_event=_printer, plots=not no_plots)
+    click.echo("")
+    if res.tables_text:
+        click.echo(res.tables_text)
+        click.echo("")
+    for note in res.notes:
+        click.echo(f"note: {note}")
+    if res.report:
+        click.echo(f"report: {res.report}")
+    click.echo(f"work folder: {res.workdir} ({res.elapsed_s:.1f} s)")
+    click.echo(res.verdict)
+    if not res.reached:
+        sys.exit(1)

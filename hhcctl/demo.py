@@ -1,0 +1,179 @@
+"""The source paper's test end to end on an in-process emulated rig (``hhcctl demo``).
+
+Tracking (default): the ``paper-hover-tracking`` scenario (Bo105 model rotor in hover
+at 1500 N), offsets limited to 0.3 deg, 10 random identification points, three
+controller steps with thrust compensation and automatic approval — the paper's second
+in-flight tracking test (94.2 % reduction of the 1/rev Z forces after three steps, thrust
+within 1 %).
+
+HHC (``hhc=True``): the ``hart2-forward-flight`` scenario (mu = 0.318, the paper's S4
+case), HHC 2..5/rev, 4/rev hub loads — the paper's simulation reached 90 % on Fz 4/rev.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["DemoResult", "run_demo", "DEMOS"]
+
+#: The two demos: scenario and loop settings, and the paper's figure to reach.
+DEMOS = {
+    "tracking": {
+        "scenario": "paper-hover-tracking", "mode": "tracking", "limit": 0.3,
+        "ident_points": 10, "steps": 3, "signals": ["Z1", "Z2", "Z3", "Z4"], "harmonic": 1,
+        "hub": False, "thrust_compensation": True, "thrust": "hold", "revs": 32,
+        "goal_pct": 94.2, "thrust_tol_pct": 1.0, "goal_signal": "mean",
+    },
+    "hhc": {
+        "scenario": "hart2-forward-flight", "mode": "hhc", "limit": 0.5,
+        "ident_points": 20, "steps": 3, "signals": ["Fz", "Mx", "My"], "harmonic": 4,
+        "hub": True, "thrust_compensation": False, "thrust": "free", "revs": 32,
+        "goal_pct": 90.0, "thrust_tol_pct": None, "goal_signal": "Fz",
+    },
+}
+
+
+@dataclass
+class DemoResult:
+    """What the demo did and whether it reached the paper's figure.
+
+    Attributes
+    ----------
+    workdir : str
+    kind : {"tracking", "hhc"}
+    loop : LoopResult
+    reached : bool
+        The paper's reduction within the steps (and the thrust within its tolerance).
+    verdict : str
+        One sentence saying so plainly.
+    reduction_pct : float
+        Of the goal signal (the mean of the Z transducers, or Fz), final step.
+    thrust_change_pct : float
+    tables_text : str
+        The paper's tables beside ours.
+    plots : list of str
+    report : str
+    elapsed_s : float
+    """
+
+    workdir: str
+    kind: str
+    loop: object
+    reached: bool
+    verdict: str
+    reduction_pct: float
+    thrust_change_pct: float
+    tables_text: str = ""
+    plots: list = field(default_factory=list)
+    report: str = ""
+    elapsed_s: float = 0.0
+    notes: list = field(default_factory=list)
+
+
+def _goal_reduction(loop, goal_signal: str) -> float:
+    if not loop.steps:
+        return 0.0
+    if goal_signal == "mean":
+        return loop.steps[-1].reduction_pct
+    b = loop.baseline_amps.get(goal_signal)
+    f = loop.steps[-1].amps.get(goal_signal)
+    return 100.0 * (1.0 - f / b) if b and f is not None else float("nan")
+
+
+def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: int | None = None,
+             on_event=None, plots: bool = True) -> DemoResult:
+    """Start an emulated rig on loopback with a fresh key and run the loop against it.
+
+    Parameters
+    ----------
+    workdir : path, optional
+        The work folder; a fresh ``hhcctl-demo-<time>`` under the current directory by
+        default. It keeps every recording, the T file, each proposal, the journals, the
+        plots and the report.
+    hhc : bool
+        The HHC demo instead of tracking.
+    speed : float
+        Emulator speed over real time (it runs as fast as the plant allows up to this).
+    seed : int, optional
+        Plant noise seed (the scenario's by default) and identification schedule seed.
+    on_event : callable(kind, text, **fields), optional
+        Progress (see :func:`hhcctl.loop.run_loop`).
+    plots : bool
+        Draw the plots and write the report.
+
+    Returns
+    -------
+    DemoResult
+    """
+    from hhcctl.hil.keys import generate_key
+    from hhcctl.hil.server import start_in_thread
+    from hhcctl.loop import LoopSettings, run_loop
+
+    t0 = time.monotonic()
+    kind = "hhc" if hhc else "tracking"
+    cfg = DEMOS[kind]
+    if workdir is None:
+        workdir = Path.cwd() / time.strftime(f"hhcctl-demo-{kind}-%Y%m%d-%H%M%S")
+    wd = Path(workdir)
+    wd.mkdir(parents=True, exist_ok=True)
+    key = wd / "rig.key"
+    if not key.exists():
+        generate_key(key)
+    say = on_event or (lambda kind_, text, **kw: None)
+    with start_in_thread(cfg["scenario"], key, port=0, speed=speed, export_dir=wd / "rig-export",
+                         seed=seed, limits=_demo_limits(cfg)) as rig:
+        say("rig", f"emulated META rig ({cfg['scenario']}) on {rig.rig_address}, "
+                   f"closed loop: every proposal is approved automatically")
+        settings = LoopSettings(
+            rig=rig.rig_address, key=str(key), mode=cfg["mode"], limit=cfg["limit"],
+            workdir=str(wd), ident_points=cfg["ident_points"], steps=cfg["steps"],
+            auto_approve=True, operator="demo (auto-approve)", signals=cfg["signals"],
+            harmonic=cfg["harmonic"], hub=cfg["hub"], revs=cfg["revs"], thrust=cfg["thrust"],
+            thrust_compensation=cfg["thrust_compensation"], seed=seed if seed is not None else 7,
+            scenario=cfg["scenario"])
+        loop = run_loop(settings, on_event=on_event)
+    red = _goal_reduction(loop, cfg["goal_signal"])
+    thrust_pct = loop.steps[-1].thrust_change_pct if loop.steps else float("nan")
+    ok = red >= cfg["goal_pct"]
+    if cfg["thrust_tol_pct"] is not None:
+        ok = ok and abs(thrust_pct) <= cfg["thrust_tol_pct"]
+    what = ("mean 1/rev Z force" if kind == "tracking" else f"{cfg['goal_signal']} 4/rev")
+    paper = (f"the paper: {cfg['goal_pct']} % in three steps, thrust within 1 %" if kind == "tracking"
+             else f"the paper's S4 simulation: Fz 4/rev down {cfg['goal_pct']:.0f} %")
+    thrust_txt = f", thrust {thrust_pct:+.2f} %" if thrust_pct == thrust_pct else ""
+    verdict = (f"{'REACHED' if ok else 'NOT REACHED'}: {what} down {red:.1f} % after "
+               f"{len(loop.steps)} step(s){thrust_txt} ({paper})")
+    res = DemoResult(workdir=str(wd), kind=kind, loop=loop, reached=bool(ok), verdict=verdict,
+                     reduction_pct=float(red), thrust_change_pct=float(thrust_pct))
+    try:
+        from hhcctl.report import final_tables
+
+        res.tables_text = final_tables(wd).format_text()
+    except ImportError:  # pragma: no cover - report module is part of the package
+        pass
+    if plots:
+        try:
+            from hhcctl.plots import draw_all
+            from hhcctl.report import write_report
+
+            res.plots = [str(p) for p in draw_all(wd)]
+            res.report = write_report(wd, wd / "report.html").path
+        except ImportError as exc:  # matplotlib is an extra: say so, do not fail the run
+            res.notes.append(f"plots and report skipped: {exc} (pip install 'hhcctl[plots]')")
+    res.elapsed_s = time.monotonic() - t0
+    return res
+
+
+def _demo_limits(cfg):
+    """Rig-side limits for the demo: the rig's defaults, widened to the demo's limit."""
+    import dataclasses
+
+    from hhcctl.hil.rig import RigLimits
+
+    lim = RigLimits.default()
+    if cfg["mode"] == "hhc":
+        return dataclasses.replace(lim, hhc_max_deg=max(lim.hhc_max_deg, cfg["limit"]))
+    return dataclasses.replace(lim, tracking_max_offset_deg=max(lim.tracking_max_offset_deg,
+                                                                cfg["limit"]))

@@ -1,0 +1,620 @@
+"""The semi-closed loop against a rig: baseline, identification cycle, controller steps.
+
+:func:`run_loop` runs the source paper's sequence against a rig (real or emulated) and
+keeps everything it makes in a work folder (layout in docs/loop.md):
+
+1. a baseline recording;
+2. the automatic identification cycle: random controls within the limits, push, wait
+   for the transient to settle (at least ``min_settle_s`` of rotor time and the rig's
+   settled flag, then a steady verdict of the recording), record, N times; identify T;
+3. controller steps: solve, show the proposal with its predicted effect, ask the
+   operator (or approve automatically: closed loop), push, settle, record, analyse,
+   compare the achieved reduction with the prediction; optionally re-identify T with the
+   new point;
+4. stop at the target, after K steps, on the operator's refusal, or on a rig fault —
+   on a fault the rig's dynamic inputs are stopped (set to zero), so it is always left in
+   a known state, which the result reports.
+
+Every completed action is journaled (fsynced JSON lines) before the next begins, and
+every command to the rig carries a command id derived from the run and the step, so
+:func:`run_loop` with ``resume=True`` continues after a crash without repeating or
+skipping a step: a command re-sent after a crash is applied once by the rig.
+
+The library never prints: progress goes to the ``on_event`` callback, approval to the
+``confirm`` callback (``hhcctl loop`` wires both to the terminal).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hhcctl.errors import HhcctlError, InputError, RefusedError
+
+__all__ = ["LoopSettings", "LoopResult", "StepOutcome", "run_loop", "measure"]
+
+JOURNAL = "journal.jsonl"
+PUSH_JOURNAL = "push-journal.jsonl"
+RUN_FILE = "run.json"
+
+
+@dataclass
+class LoopSettings:
+    """What one loop run does.
+
+    Attributes
+    ----------
+    rig : str
+        ``HOST:PORT`` of the rig.
+    key : str
+        Path of the pre-shared key file.
+    mode : {"tracking", "hhc"}
+    limit : float
+        delta, deg (per blade in tracking, per harmonic in HHC).
+    workdir : str
+        The work folder.
+    ident_points : int
+        Random identification points.
+    steps : int
+        Controller steps at most (K).
+    target_pct : float, optional
+        Stop once the reduction of the mean amplitude reaches this, %.
+    auto_approve : bool
+        Closed loop: approve every proposal without asking.
+    operator : str
+        Who approves (journaled).
+    signals : list of str, optional
+        Load signals (default Z1..Z4 in tracking, Fz, Mx, My in HHC).
+    harmonic : int, optional
+        Controlled order n (default 1 in tracking, N_b = 4 in HHC).
+    hub : bool, optional
+        Signals are hub loads (default: HHC).
+    revs : int
+        Revolutions per recording.
+    thrust : {"hold", "free"}
+    thrust_compensation : bool
+        Mark pushes for the feed-forward collective correction.
+    constraint : {"l1", "circle", "box"}
+    solver : str, optional
+    method : {"batch", "rls"}
+        Identification method.
+    update_tmatrix : bool
+        Re-identify T with each controller step's point.
+    min_settle_s : float
+        Rotor time to wait after a control change before recording, s (the paper: 1 s).
+    max_records : int
+        Recordings tried per point until one is steady.
+    seed : int, optional
+        Seed of the identification schedule.
+    scenario : str, optional
+        The emulated scenario's name (informational).
+    """
+
+    rig: str
+    key: str
+    mode: str
+    limit: float
+    workdir: str
+    ident_points: int = 10
+    steps: int = 3
+    target_pct: float | None = None
+    auto_approve: bool = False
+    operator: str = "operator"
+    signals: list | None = None
+    harmonic: int | None = None
+    hub: bool | None = None
+    revs: int = 32
+    thrust: str = "hold"
+    thrust_compensation: bool = False
+    constraint: str = "l1"
+    solver: str | None = None
+    method: str = "batch"
+    update_tmatrix: bool = False
+    min_settle_s: float = 1.0
+    max_records: int = 3
+    seed: int | None = None
+    scenario: str | None = None
+
+    def resolved(self) -> "LoopSettings":
+        """A copy with the mode-dependent defaults filled in and checked."""
+        if self.mode not in ("tracking", "hhc"):
+            raise InputError(f"--mode must be tracking or hhc, got {self.mode!r}")
+        if not (self.limit > 0 and np.isfinite(self.limit)):
+            raise InputError(f"--limit must be a positive number of degrees, got {self.limit}")
+        if self.ident_points < 1 or self.steps < 0 or self.revs < 8:
+            raise InputError("--ident-points must be >= 1, --steps >= 0 and revolutions >= 8")
+        d = asdict(self)
+        if d["signals"] is None:
+            d["signals"] = ["Z1", "Z2", "Z3", "Z4"] if self.mode == "tracking" else ["Fz", "Mx", "My"]
+        if d["harmonic"] is None:
+            d["harmonic"] = 1 if self.mode == "tracking" else 4
+        if d["hub"] is None:
+            d["hub"] = self.mode == "hhc"
+        return LoopSettings(**d)
+
+
+@dataclass
+class StepOutcome:
+    """One controller step's result.
+
+    Attributes
+    ----------
+    step : int
+    gamma_deg : list of float
+        The applied controls.
+    mean_amp : float
+        Mean amplitude of the controlled signals at the controlled order, after the step.
+    amps : dict
+        signal -> amplitude after the step.
+    reduction_pct : float
+        Against the baseline mean amplitude.
+    predicted_reduction_pct : float
+        What the proposal predicted (against the loads it started from).
+    predicted_mean_amp : float
+        The proposal's predicted mean amplitude.
+    thrust_change_N, thrust_change_pct : float
+        Mean Fz against the baseline (NaN without a balance calibration).
+    recording : str
+    """
+
+    step: int
+    gamma_deg: list
+    mean_amp: float
+    amps: dict
+    reduction_pct: float
+    predicted_reduction_pct: float
+    predicted_mean_amp: float
+    thrust_change_N: float
+    thrust_change_pct: float
+    recording: str
+
+
+@dataclass
+class LoopResult:
+    """What a loop run did.
+
+    Attributes
+    ----------
+    workdir : str
+    settings : dict
+    baseline_amps : dict
+        signal -> baseline amplitude.
+    baseline_mean_amp : float
+    baseline_thrust_N : float
+    identification : list of dict
+        Per point: controls, mean amplitude, recording.
+    tmatrix : str
+        The T file.
+    steps : list of StepOutcome
+    stop_reason : {"target", "steps", "refused", "fault"}
+    message : str
+    final_controls : dict
+        What the rig applied at the end (header ``controls`` form).
+    """
+
+    workdir: str
+    settings: dict
+    baseline_amps: dict
+    baseline_mean_amp: float
+    baseline_thrust_N: float
+    identification: list = field(default_factory=list)
+    tmatrix: str = ""
+    steps: list = field(default_factory=list)
+    stop_reason: str = ""
+    message: str = ""
+    final_controls: dict = field(default_factory=dict)
+
+    @property
+    def final_reduction_pct(self) -> float:
+        """Reduction after the last step (0 without steps)."""
+        return self.steps[-1].reduction_pct if self.steps else 0.0
+
+    @property
+    def best_reduction_pct(self) -> float:
+        """Best reduction over the steps."""
+        return max((s.reduction_pct for s in self.steps), default=0.0)
+
+
+# ----------------------------------------------------------------------------------
+def measure(path, signals, harmonic: int, hub: bool) -> tuple[dict, float, float, object]:
+    """Amplitudes of the controlled signals, their mean, the mean thrust, the analysis.
+
+    Returns
+    -------
+    amps : dict
+        signal -> A_n.
+    mean_amp : float
+    thrust_N : float
+        Window mean of Fz (NaN without a balance calibration).
+    result : AnalysisResult
+    """
+    from hhcctl.formats.recording import open_recording
+    from hhcctl.pipelines.analysis import analyze
+
+    rec = open_recording(path)
+    sigs = list(signals)
+    with_fz = rec.calibration is not None and "Fz" not in sigs
+    res = analyze(rec, harmonics=sorted({0, harmonic}), signals=sigs + (["Fz"] if with_fz else []),
+                  hub=False)
+    amps = {s: res.amplitude(s, harmonic) for s in sigs}
+    thrust = res.stats("Fz", 0).c if (with_fz or "Fz" in sigs) else float("nan")
+    return amps, float(np.mean(list(amps.values()))), float(thrust), res
+
+
+class _Run:
+    """State of one run, rebuilt from the journal on resume."""
+
+    def __init__(self, s: LoopSettings, on_event, confirm):
+        from hhcctl.hil.client import Journal, RigClient
+        from hhcctl.hil.keys import load_key
+
+        self.s = s
+        self.wd = Path(s.workdir)
+        self.on_event = on_event or (lambda kind, text, **kw: None)
+        self.confirm = confirm
+        self.journal = Journal(self.wd / JOURNAL)
+        self.push_journal = self.wd / PUSH_JOURNAL
+        self.client = RigClient(s.rig, load_key(s.key), timeout_s=10.0)
+        self.done: dict = {}   # (phase, index) -> journal entry of the recording
+        self.events: list = []
+
+    # -- journal ----------------------------------------------------------------------
+    def log(self, event: str, **fields) -> dict:
+        entry = self.journal.append(event, **fields)
+        self.events.append(entry)
+        return entry
+
+    def load(self) -> None:
+        from hhcctl.hil.client import read_journal
+
+        path = self.wd / JOURNAL
+        if not path.exists():
+            return
+        self.events = read_journal(path)
+        for e in self.events:
+            if e.get("event") == "recording":
+                self.done[(e["phase"], int(e["index"]))] = e
+
+    def find(self, event: str, **match) -> dict | None:
+        for e in reversed(self.events):
+            if e.get("event") == event and all(e.get(k) == v for k, v in match.items()):
+                return e
+        return None
+
+    # -- rig ----------------------------------------------------------------------------
+    def wait_settled(self) -> None:
+        """Rig settled and at least min_settle_s of rotor time after the change."""
+        st = self.client.status().raw
+        nominal_hz = 17.5
+        need = int(np.ceil(self.s.min_settle_s * nominal_hz))
+        start = int(st.get("revolutions", 0))
+        t_end = time.monotonic() + 120.0
+        while True:
+            if st.get("settled", True) and int(st.get("revolutions", 0)) - start >= need:
+                return
+            if time.monotonic() > t_end:
+                raise RefusedError("the rig did not settle within 120 s after the control change")
+            time.sleep(0.01)
+            st = self.client.status().raw
+
+    def record_point(self, phase: str, index: int, name: str) -> dict:
+        """Settle, record until steady (max_records tries), analyse; journal it."""
+        from hhcctl.hil.client import record
+
+        if (phase, index) in self.done:
+            return self.done[(phase, index)]
+        s = self.s
+        (self.wd / "recordings").mkdir(exist_ok=True)
+        (self.wd / "analysis").mkdir(exist_ok=True)
+        for attempt in range(1, s.max_records + 1):
+            self.wait_settled()
+            tag = name if attempt == 1 else f"{name}-retry{attempt}"
+            out = self.wd / "recordings" / f"{tag}.tdx"
+            rr = record(self.client, s.revs, tag, out)
+            amps, mean_amp, thrust, res = measure(rr.path, s.signals, s.harmonic, s.hub)
+            doc = res.to_json()
+            apath = self.wd / "analysis" / f"{tag}.json"
+            _write_json(apath, doc)
+            if res.steady and rr.settled:
+                break
+            self.on_event("unsteady", f"{tag}: not steady ({'; '.join(res.unsteady()) or 'rig did not settle'}), recording again")
+        entry = self.log("recording", phase=phase, index=index, path=f"recordings/{out.name}",
+                         analysis=f"analysis/{apath.name}", sha256=rr.sha256,
+                         controls=res.controls, steady=bool(res.steady and rr.settled),
+                         mean_amp=mean_amp, amps=amps, thrust_N=thrust)
+        self.done[(phase, index)] = entry
+        return entry
+
+    def stop_rig(self) -> dict:
+        try:
+            return self.client.stop().controls
+        except HhcctlError:
+            return {}
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    from hhcctl.pipelines.tmatrix import write_json_atomic
+
+    write_json_atomic(path, doc)
+
+
+def _gamma_from(controls: dict, mode: str) -> list:
+    from hhcctl.pipelines.identification import gamma_from_controls
+
+    return [float(v) for v in gamma_from_controls(controls, mode)]
+
+
+def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, confirm=None) -> LoopResult:
+    """Run the semi-closed loop (see the module docstring).
+
+    Parameters
+    ----------
+    settings : LoopSettings
+    resume : bool
+        Continue the run journaled in ``settings.workdir``.
+    on_event : callable(kind, text, **fields), optional
+        Progress reports (``"baseline"``, ``"ident"``, ``"identified"``, ``"proposal"``,
+        ``"step"``, ``"stop"``, ``"unsteady"``).
+    confirm : callable(text) -> bool, optional
+        Asks the operator to approve a proposal (``text`` describes it). Required unless
+        ``settings.auto_approve``.
+
+    Returns
+    -------
+    LoopResult
+
+    Raises
+    ------
+    InputError
+        Bad settings, a work folder that holds another run, an unreadable key.
+    RefusedError
+        Identification refused (e.g. insufficient excitation); the rig is left as it is.
+    """
+    from hhcctl.hil.client import RigRefused, RigTimeout, push
+    from hhcctl.pipelines.excitation import make_schedule
+    from hhcctl.pipelines.identification import identify
+    from hhcctl.pipelines.proposal import propose
+
+    wd = Path(settings.workdir)
+    run_file = wd / RUN_FILE
+    if resume:
+        if not run_file.exists():
+            raise InputError("no loop run to resume here (run.json missing)", str(wd))
+        saved = json.loads(run_file.read_text())
+        s = LoopSettings(**{k: v for k, v in saved["settings"].items()
+                            if k in LoopSettings.__dataclass_fields__})
+        s.rig, s.key = settings.rig or s.rig, settings.key or s.key
+        run_id = saved["run_id"]
+    else:
+        s = settings.resolved()
+        if run_file.exists() or (wd / JOURNAL).exists():
+            raise InputError("the work folder already holds a loop run (use --resume or another "
+                             "--workdir)", str(wd))
+        if not s.auto_approve and confirm is None:
+            raise InputError("a semi-closed loop needs an operator to confirm (or auto_approve)")
+        wd.mkdir(parents=True, exist_ok=True)
+        run_id = secrets.token_hex(4)
+        doc = {"run_id": run_id, "settings": asdict(s), **{
+            "mode": s.mode, "scenario": s.scenario, "limit_deg": s.limit, "signals": s.signals,
+            "harmonic": s.harmonic, "steps": s.steps, "target_pct": s.target_pct,
+            "auto_approve": s.auto_approve, "ident_points": s.ident_points,
+            "thrust_compensation": s.thrust_compensation,
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}}
+        _write_json(run_file, doc)
+    run = _Run(s, on_event, confirm)
+    try:
+        return _drive(run, run_id, resume, push, make_schedule, identify, propose,
+                      RigRefused, RigTimeout)
+    finally:
+        run.client.close()
+
+
+def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, RigRefused, RigTimeout):
+    s, wd = run.s, run.wd
+    if resume:
+        run.load()
+        stop = run.find("stop")
+        if stop is not None:
+            raise InputError(f"this run already ended ({stop.get('reason')}: {stop.get('message', '')})",
+                             str(wd))
+    else:
+        run.log("start", run_id=run_id, settings=asdict(s))
+
+    def fault(exc) -> LoopResult:
+        controls = run.stop_rig()
+        msg = f"rig fault: {exc}; dynamic inputs stopped"
+        run.log("stop", reason="fault", message=msg, rig_controls=controls)
+        run.on_event("stop", msg)
+        return _result(run, "fault", msg, controls)
+
+    try:
+        # 1. baseline: dynamic inputs to zero, under the run's thrust compensation setting
+        # (T differs with and without it, so every point of a run shares it)
+        if ("baseline", 0) not in run.done:
+            n = len(_gamma_from(run.client.status().controls, s.mode))
+            run.client.set_controls(s.mode, [0.0] * n, thrust_compensation=s.thrust_compensation,
+                                    command_id=f"{run_id}-baseline")
+        base = run.record_point("baseline", 0, "000-baseline")
+        run.on_event("baseline", f"baseline: mean {s.harmonic}/rev amplitude {base['mean_amp']:.2f}",
+                     entry=base)
+
+        # 2. identification cycle
+        sched = make_schedule(s.mode, s.limit, s.ident_points, seed=s.seed,
+                              thrust_compensation=s.thrust_compensation,
+                              zero_sum=False)
+        if not (wd / "schedule.json").exists():
+            sched.write(wd / "schedule.json")
+        for k, g in enumerate(np.asarray(sched.points), 1):
+            if ("ident", k) in run.done:
+                continue
+            run.client.set_controls(s.mode, [float(v) for v in g],
+                                    thrust_compensation=s.thrust_compensation,
+                                    command_id=f"{run_id}-ident-{k:02d}")
+            e = run.record_point("ident", k, f"ident-{k:02d}")
+            run.on_event("ident", f"identification point {k}/{s.ident_points}: mean amplitude "
+                         f"{e['mean_amp']:.2f}", entry=e)
+        tpath = wd / "T.json"
+        files = [wd / run.done[("baseline", 0)]["path"]] + [
+            wd / run.done[("ident", k)]["path"] for k in range(1, s.ident_points + 1)]
+        if run.find("identified") is None or not tpath.exists():
+            tm = identify([str(f) for f in files], s.mode, signals=s.signals,
+                          harmonics=[s.harmonic], hub=s.hub, method=s.method)
+            tm.write(tpath)
+            q = tm.quality if hasattr(tm, "quality") else {}
+            run.log("identified", tmatrix="T.json", quality=_plain(q))
+            run.on_event("identified", _describe_quality(q), quality=q)
+    except RefusedError as exc:
+        if isinstance(exc, (RigRefused, RigTimeout)):
+            return fault(exc)
+        raise
+    except OSError as exc:
+        return fault(exc)
+
+    # 3. controller steps
+    baseline = run.done[("baseline", 0)]
+    current = wd / baseline["path"]
+    k0 = 1
+    for k in range(1, s.steps + 1):
+        if ("step", k) in run.done:
+            current = wd / run.done[("step", k)]["path"]
+            k0 = k + 1
+    for k in range(k0, s.steps + 1):
+        ppath = wd / "proposals" / f"step-{k:02d}.json"
+        ppath.parent.mkdir(exist_ok=True)
+        try:
+            if run.find("proposal", step=k) is None or not ppath.exists():
+                prop = propose(wd / "T.json", current, s.limit, thrust=s.thrust if s.mode == "tracking" else "free",
+                               thrust_compensation=s.thrust_compensation, constraint=s.constraint,
+                               solver=s.solver)
+                prop.write(ppath)
+                run.log("proposal", step=k, path=f"proposals/{ppath.name}",
+                        gamma_deg=list(prop.gamma_deg),
+                        predicted_reduction_pct=prop.predicted.get("reduction_pct"))
+            approval = run.find("approval", step=k)
+            if approval is None:
+                from hhcctl.hil.client import describe_proposal, load_proposal
+
+                text = describe_proposal(load_proposal(ppath), run.client.status())
+                run.on_event("proposal", text, step=k)
+                approved = True if s.auto_approve else bool(run.confirm(text))
+                approval = run.log("approval", step=k, approved=approved, operator=s.operator,
+                                   auto=s.auto_approve)
+            if not approval["approved"]:
+                controls = run.client.status().controls
+                msg = f"the operator refused step {k}; the rig keeps what it applies"
+                run.log("stop", reason="refused", message=msg, rig_controls=controls)
+                run.on_event("stop", msg)
+                return _result(run, "refused", msg, controls)
+            if run.find("pushed", step=k) is None:
+                pr = push(run.client, str(ppath), operator=s.operator, journal=run.push_journal,
+                          confirm=None, command_id=f"{run_id}-step-{k:02d}")
+                run.log("pushed", step=k, command_id=pr.command_id, applied=pr.target or pr.controls)
+            e = run.record_point("step", k, f"step-{k:02d}")
+        except (RigRefused, RigTimeout, OSError) as exc:
+            return fault(exc)
+        current = wd / e["path"]
+        out = _outcome(run, k, e, baseline, ppath)
+        run.log("step_result", step=k, mean_amp=out.mean_amp, reduction_pct=out.reduction_pct,
+                predicted_reduction_pct=out.predicted_reduction_pct,
+                thrust_change_N=out.thrust_change_N, amps=out.amps)
+        run.on_event("step", f"step {k}: mean amplitude {out.mean_amp:.2f} ({out.reduction_pct:.1f} % "
+                     f"below baseline; predicted {out.predicted_reduction_pct:.1f} %), thrust "
+                     f"{out.thrust_change_N:+.1f} N", outcome=out)
+        if s.update_tmatrix:
+            files = [wd / e2["path"] for (ph, _), e2 in sorted(run.done.items(), key=lambda kv: kv[1]["time_utc"])]
+            try:
+                identify([str(f) for f in files], s.mode, signals=s.signals, harmonics=[s.harmonic],
+                         hub=s.hub, method=s.method).write(wd / "T.json")
+                run.log("identified", tmatrix="T.json", update_after_step=k)
+            except RefusedError as exc:
+                run.on_event("identified", f"T not updated after step {k}: {exc}")
+        if s.target_pct is not None and out.reduction_pct >= s.target_pct:
+            controls = run.client.status().controls
+            msg = f"target {s.target_pct:g} % reached after step {k} ({out.reduction_pct:.1f} %)"
+            run.log("stop", reason="target", message=msg, rig_controls=controls)
+            run.on_event("stop", msg)
+            return _result(run, "target", msg, controls)
+    controls = run.client.status().controls
+    msg = f"{s.steps} controller step(s) done"
+    run.log("stop", reason="steps", message=msg, rig_controls=controls)
+    run.on_event("stop", msg)
+    return _result(run, "steps", msg, controls)
+
+
+def _outcome(run: _Run, k: int, e: dict, baseline: dict, ppath: Path) -> StepOutcome:
+    doc = json.loads(ppath.read_text())
+    pred = doc.get("predicted", {})
+    pamps = pred.get("amplitudes", {})
+    sig_pred = [pamps[sg] for sg in run.s.signals if sg in pamps]
+    pmean = float(np.mean(sig_pred)) if sig_pred else float("nan")
+    b = baseline["mean_amp"]
+    dthrust = e["thrust_N"] - baseline["thrust_N"]
+    return StepOutcome(
+        step=k, gamma_deg=_gamma_from(e["controls"], run.s.mode), mean_amp=e["mean_amp"],
+        amps=e["amps"], reduction_pct=100.0 * (1.0 - e["mean_amp"] / b) if b > 0 else 0.0,
+        predicted_reduction_pct=100.0 * (1.0 - pmean / b) if b > 0 and np.isfinite(pmean) else float("nan"),
+        predicted_mean_amp=pmean, thrust_change_N=float(dthrust),
+        thrust_change_pct=float(100.0 * dthrust / baseline["thrust_N"]) if baseline["thrust_N"] else float("nan"),
+        recording=e["path"])
+
+
+def _result(run: _Run, reason: str, message: str, controls: dict) -> LoopResult:
+    base = run.done.get(("baseline", 0), {})
+    steps = []
+    for e in run.events:
+        if e.get("event") == "step_result":
+            k = int(e["step"])
+            steps.append(_outcome(run, k, run.done[("step", k)], base,
+                                  run.wd / "proposals" / f"step-{k:02d}.json"))
+    idents = [{"index": i, "controls": run.done[("ident", i)]["controls"],
+               "mean_amp": run.done[("ident", i)]["mean_amp"], "recording": run.done[("ident", i)]["path"]}
+              for (ph, i) in sorted(run.done) if ph == "ident"]
+    return LoopResult(
+        workdir=str(run.wd), settings=asdict(run.s), baseline_amps=base.get("amps", {}),
+        baseline_mean_amp=base.get("mean_amp", float("nan")),
+        baseline_thrust_N=base.get("thrust_N", float("nan")), identification=idents,
+        tmatrix=str(run.wd / "T.json") if (run.wd / "T.json").exists() else "",
+        steps=steps, stop_reason=reason, message=message, final_controls=controls)
+
+
+def _plain(x):
+    """JSON-safe copy of quality figures (numpy arrays and scalars to lists and floats)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _describe_quality(q: dict) -> str:
+    """One line: points, condition of the excitation, residual against noise, LOO error."""
+    if not q:
+        return "T identified"
+
+    def rms(key):
+        v = q.get(key)
+        if isinstance(v, dict) and v:
+            return float(np.sqrt(np.mean(np.square(list(v.values())))))
+        return v if isinstance(v, (int, float)) else None
+
+    parts = [f"{q['points_used']} points"] if "points_used" in q else []
+    if isinstance(q.get("condition"), (int, float)):
+        parts.append(f"excitation condition {q['condition']:.3g}")
+    for key, name in (("residual_rms", "residual RMS"), ("noise_floor", "noise floor"),
+                      ("loo_rms", "leave-one-out RMS")):
+        v = rms(key)
+        if v is not None:
+            parts.append(f"{name} {v:.3g}")
+    if q.get("outliers"):
+        parts.append(f"outliers: {', '.join(map(str, q['outliers']))}")
+    return "T identified: " + ", ".join(parts)
