@@ -1,0 +1,127 @@
+"""The semi-closed loop end to end on the emulated rig: demo, refusal, resume, faults."""
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from hhcctl.cli import cli
+from hhcctl.errors import InputError
+from hhcctl.hil.client import read_journal
+from hhcctl.hil.keys import generate_key
+from hhcctl.hil.server import start_in_thread
+from hhcctl.loop import LoopSettings, run_loop
+
+
+def _settings(rig, key, wd, **kw):
+    base = dict(rig=rig.rig_address, key=str(key), mode="tracking", limit=0.3, workdir=str(wd),
+                ident_points=6, steps=2, revs=16, thrust_compensation=True, seed=3,
+                scenario="paper-hover-tracking")
+    base.update(kw)
+    return LoopSettings(**base)
+
+
+@pytest.fixture
+def rig(tmp_path):
+    key = tmp_path / "rig.key"
+    generate_key(key)
+    with start_in_thread("paper-hover-tracking", key, speed=1000, export_dir=tmp_path / "export",
+                         seed=5) as handle:
+        yield handle, key
+
+
+def _events(wd):
+    return [e["event"] for e in read_journal(Path(wd) / "journal.jsonl")]
+
+
+def test_demo_reaches_the_papers_reduction(tmp_path):
+    r = CliRunner().invoke(cli, ["demo", "--workdir", str(tmp_path / "demo"), "--no-plots"])
+    assert r.exit_code == 0, r.output
+    assert "REACHED" in r.output and "NOT REACHED" not in r.output
+    wd = tmp_path / "demo"
+    for name in ("T.json", "journal.jsonl", "push-journal.jsonl", "run.json", "schedule.json",
+                 "proposals/step-01.json", "proposals/step-03.json",
+                 "recordings/000-baseline.tdx", "recordings/step-03.tdx"):
+        assert (wd / name).exists(), name
+    results = [e for e in read_journal(wd / "journal.jsonl") if e["event"] == "step_result"]
+    assert len(results) == 3
+    assert results[-1]["reduction_pct"] >= 94.2
+    assert "paper T3" in r.output and "Z4" in r.output  # the paper's tables beside ours
+
+
+def test_operator_refusal_stops_and_leaves_the_rig_as_it_was(rig, tmp_path):
+    handle, key = rig
+    asked = []
+    res = run_loop(_settings(handle, key, tmp_path / "w"),
+                   confirm=lambda text: asked.append(text) or False)
+    assert res.stop_reason == "refused" and len(asked) == 1
+    assert "Proposal" in asked[0]
+    # the last identification point is what the rig still applies: nothing was pushed
+    last_ident = res.identification[-1]["controls"]["offsets_deg"]
+    assert res.final_controls["offsets_deg"] == pytest.approx(last_ident)
+    assert "pushed" not in _events(tmp_path / "w")
+
+
+def test_resume_continues_without_repeating_or_skipping(rig, tmp_path):
+    handle, key = rig
+    wd = tmp_path / "w"
+    calls = {"n": 0}
+
+    def crash_on_second(text):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("operator's terminal died")
+        return True
+
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(_settings(handle, key, wd), confirm=crash_on_second)
+    before = read_journal(wd / "journal.jsonl")
+    assert [e["event"] for e in before].count("step_result") == 1
+    res = run_loop(LoopSettings(rig=handle.rig_address, key=str(key), mode="tracking", limit=0.3,
+                                workdir=str(wd)), resume=True, confirm=lambda text: True)
+    assert res.stop_reason == "steps"
+    ev = read_journal(wd / "journal.jsonl")
+    recs = [(e["phase"], e["index"]) for e in ev if e["event"] == "recording"]
+    assert len(recs) == len(set(recs)) == 1 + 6 + 2  # baseline, six points, two steps: once each
+    assert [e["step"] for e in ev if e["event"] == "pushed"] == [1, 2]
+    assert len(res.steps) == 2
+    # a finished run is not resumed again
+    with pytest.raises(InputError, match="already ended"):
+        run_loop(LoopSettings(rig=handle.rig_address, key=str(key), mode="tracking", limit=0.3,
+                              workdir=str(wd)), resume=True)
+
+
+def test_refuses_a_folder_with_a_run_and_missing_confirm(rig, tmp_path):
+    handle, key = rig
+    with pytest.raises(InputError, match="confirm"):
+        run_loop(_settings(handle, key, tmp_path / "a"))
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "run.json").write_text("{}")
+    with pytest.raises(InputError, match="already holds"):
+        run_loop(_settings(handle, key, tmp_path / "b", auto_approve=True))
+
+
+def test_rig_fault_stops_and_reports(tmp_path):
+    key = tmp_path / "rig.key"
+    generate_key(key)
+    handle = start_in_thread("paper-hover-tracking", key, speed=1000, export_dir=tmp_path / "x")
+    seen = []
+
+    def kill_rig_at_first_ident(kind, text, **kw):
+        seen.append(kind)
+        if kind == "baseline":
+            handle.stop()
+
+    res = run_loop(_settings(handle, key, tmp_path / "w", auto_approve=True),
+                   on_event=kill_rig_at_first_ident)
+    assert res.stop_reason == "fault"
+    assert "rig fault" in res.message
+    ev = read_journal(tmp_path / "w" / "journal.jsonl")
+    assert ev[-1]["event"] == "stop" and ev[-1]["reason"] == "fault"
+
+
+def test_loop_cli_errors_are_one_line(tmp_path):
+    r = CliRunner().invoke(cli, ["loop", "--mode", "tracking"])
+    assert r.exit_code == 2 and "needs --rig, --key, --limit" in r.output
+    assert len(r.output.strip().splitlines()) == 1
