@@ -108,9 +108,14 @@ class FinalTables:
                            f"   |{_f(b, '.1f'):>15}{_f(f, '.1f'):>8}{_f(d, '.1f'):>7}"
                            f"{_f(r, '.1f'):>8}")
         if self.progression:
-            out.append(f"Progression (mean {self.harmonic}/rev, {self.unit}): paper test 2 "
-                       f"-{PAPER['test2']['reduction_pct_step1']}% after step 1, "
-                       f"-{PAPER['test2']['reduction_pct_final']}% after step 3")
+            if self.mode == "tracking":
+                paper = (f"paper test 2 -{PAPER['test2']['reduction_pct_step1']}% after step 1, "
+                         f"-{PAPER['test2']['reduction_pct_final']}% after step 3")
+            else:
+                sim = PAPER["hhc_simulation"]
+                paper = (f"paper's S4 simulation: {sim['signal']} {sim['harmonic']}/rev "
+                         f"-{sim['reduction_pct']:.0f}%")
+            out.append(f"Progression (mean {self.harmonic}/rev, {self.unit}): {paper}")
             for num, name, amp, red, pred in self.progression:
                 if name.startswith("ident"):
                     continue
