@@ -94,6 +94,8 @@ class LoopSettings:
         Seed of the identification schedule.
     scenario : str, optional
         The emulated scenario's name (informational).
+    rig_timeout_s : float
+        Total time one request to the rig may take, retries included, s.
     """
 
     rig: str
@@ -120,6 +122,7 @@ class LoopSettings:
     max_records: int = 3
     seed: int | None = None
     scenario: str | None = None
+    rig_timeout_s: float = 10.0
 
     def resolved(self) -> "LoopSettings":
         """A copy with the mode-dependent defaults filled in and checked."""
@@ -260,7 +263,7 @@ class _Run:
         self.confirm = confirm
         self.journal = Journal(self.wd / JOURNAL)
         self.push_journal = self.wd / PUSH_JOURNAL
-        self.client = RigClient(s.rig, load_key(s.key), timeout_s=10.0)
+        self.client = RigClient(s.rig, load_key(s.key), timeout_s=s.rig_timeout_s)
         self.done: dict = {}   # (phase, index) -> journal entry of the recording
         self.events: list = []
 

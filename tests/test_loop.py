@@ -113,7 +113,7 @@ def test_rig_fault_stops_and_reports(tmp_path):
         if kind == "baseline":
             handle.stop()
 
-    res = run_loop(_settings(handle, key, tmp_path / "w", auto_approve=True),
+    res = run_loop(_settings(handle, key, tmp_path / "w", auto_approve=True, rig_timeout_s=1.0),
                    on_event=kill_rig_at_first_ident)
     assert res.stop_reason == "fault"
     assert "rig fault" in res.message
