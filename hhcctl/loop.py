@@ -475,6 +475,8 @@ def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, Ri
     except RefusedError as exc:
         if isinstance(exc, (RigRefused, RigTimeout)):
             return fault(exc)
+        # identification refused (e.g. insufficient excitation): journal it, leave the rig
+        run.log("stop", reason="refused", message=str(exc), rig_controls=run.client.status().controls)
         raise
     except OSError as exc:
         return fault(exc)
@@ -492,9 +494,19 @@ def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, Ri
         ppath.parent.mkdir(exist_ok=True)
         try:
             if run.find("proposal", step=k) is None or not ppath.exists():
-                prop = propose(wd / "T.json", current, s.limit, thrust=s.thrust if s.mode == "tracking" else "free",
-                               thrust_compensation=s.thrust_compensation, constraint=s.constraint,
-                               solver=s.solver)
+                # A recording that stayed unsteady through its retries is still the best
+                # estimate of the loads; the proposal says so and the limits still hold.
+                cur_entry = baseline if k == 1 else run.done[("step", k - 1)]
+                try:
+                    prop = propose(wd / "T.json", current, s.limit,
+                                   thrust=s.thrust if s.mode == "tracking" else "free",
+                                   thrust_compensation=s.thrust_compensation, constraint=s.constraint,
+                                   solver=s.solver, allow_unsteady=not cur_entry.get("steady", True))
+                except RefusedError as exc:
+                    controls = run.client.status().controls
+                    run.log("stop", reason="refused", message=f"step {k}: {exc}", rig_controls=controls)
+                    run.on_event("stop", f"step {k}: no proposal: {exc}")
+                    return _result(run, "refused", f"step {k}: no proposal: {exc}", controls)
                 prop.write(ppath)
                 run.log("proposal", step=k, path=f"proposals/{ppath.name}",
                         gamma_deg=list(prop.gamma_deg),
