@@ -58,7 +58,7 @@ def bench_steps(quick):
     backends = available()
     header = f"{'backend':<22}" + "".join(f"{n:>18}" for n in sizes)
     print(header)
-    base = {}
+    base, ws = {}, {}
     results = {}
     for n in sizes:
         labels, rows, T, F = _problem(n)
@@ -70,15 +70,27 @@ def bench_steps(quick):
         sense = np.zeros(G.shape[0], dtype=np.int32)
         t = _times(lambda: daqp.solve(H, q, G, h, bl, sense), 200 if quick else 2000)
         base[n] = (np.median(t), np.percentile(t, 99))
+        # DAQP's workspace API (what the daqp backend calls): update + solve only
+        model = daqp.Model()
+        model.setup(H, q, G, h, bl, sense.copy())
+
+        def ws_solve():
+            model.update(f=q, bupper=h, sense=sense)
+            return model.solve()
+
+        t = _times(ws_solve, 200 if quick else 2000)
+        ws[n] = (np.median(t), np.percentile(t, 99))
     print(f"{'daqp.solve (baseline)':<22}" + "".join(
         f"{base[n][0] * 1e6:9.1f} /{base[n][1] * 1e6:7.1f}" for n in sizes))
+    print(f"{'daqp.Model update+solve':<22}" + "".join(
+        f"{ws[n][0] * 1e6:9.1f} /{ws[n][1] * 1e6:7.1f}" for n in sizes))
     for name in backends:
         row = []
         for n in sizes:
             labels, rows, T, F = _problem(n)
             spec = ControlSpec("hhc", labels, rows, T, 0.2)
             reps = 30 if (quick or name in ("interior-point",) or "osqp" in name
-                          or "proxqp" in name) else 300
+                          or "proxqp" in name) else (3000 if name == "daqp" else 300)
             try:
                 ctrl = Controller(spec, name)
                 g0 = np.zeros(n)
@@ -90,18 +102,44 @@ def bench_steps(quick):
                 results[(name, n)] = None
                 print(f"  {name} n={n}: {type(exc).__name__}: {exc}")
         print(f"{name:<22}" + "".join(row))
+    # the target, measured interleaved so that machine load hits both alike
     labels, rows, T, F = _problem(8)
+    ctrl = Controller(ControlSpec("hhc", labels, rows, T, 0.2), "daqp")
+    q, h, b = ctrl.instance(F, np.zeros(8))
+    H, G = ctrl.qp.P, ctrl.qp.G
+    bl = np.full(G.shape[0], -1e30)
+    sense = np.zeros(G.shape[0], dtype=np.int32)
+    g0 = np.zeros(8)
+    reps = 2000 if quick else 20000
+    tb, ts = np.empty(reps), np.empty(reps)
+    for i in range(reps):
+        t0 = time.perf_counter()
+        daqp.solve(H, q, G, h, bl, sense)
+        t1 = time.perf_counter()
+        ctrl.step(F, g0)
+        t2 = time.perf_counter()
+        tb[i], ts[i] = t1 - t0, t2 - t1
+    ratio = np.median(ts) / np.median(tb)
+    print(f"target (8 controls, interleaved, {reps} pairs): daqp step median "
+          f"{np.median(ts) * 1e6:.1f} us (p99 {np.percentile(ts, 99) * 1e6:.1f}) vs daqp.solve "
+          f"{np.median(tb) * 1e6:.1f} us (p99 {np.percentile(tb, 99) * 1e6:.1f}): {ratio:.2f} x "
+          f"({'meets' if ratio <= 3 else 'MISSES'} the 3 x target)")
     spec = ControlSpec("hhc", labels, rows, T, 0.2)
     cold = _times(lambda: Controller(spec, "daqp").step(F, np.zeros(8)), 50 if quick else 300)
     cold_c = _times(lambda: Controller(spec, "clarabel").step(F, np.zeros(8)),
                     30 if quick else 200)
     print(f"cold step (Controller(T) + step), 8 controls: daqp {np.median(cold) * 1e6:.1f} us, "
           f"clarabel {np.median(cold_c) * 1e6:.1f} us")
+    print("step / daqp.solve (median), per backend: " + "; ".join(
+        f"{name} " + " ".join(f"{results[(name, n)] / base[n][0]:.1f}"
+                              if results[(name, n)] else "-" for n in sizes)
+        for name in backends))
     best = min((v, k[0]) for k, v in results.items() if k[1] == 8 and v is not None)
-    print(f"8 controls: fastest step {best[1]} {best[0] * 1e6:.1f} us = "
-          f"{best[0] / base[8][0]:.2f} x daqp.solve ({base[8][0] * 1e6:.1f} us); "
-          f"clarabel step {results[('clarabel', 8)] * 1e6:.1f} us = "
-          f"{results[('clarabel', 8)] / base[8][0]:.1f} x")
+    print(f"8 controls (table): fastest step {best[1]} {best[0] * 1e6:.1f} us = "
+          f"{best[0] / base[8][0]:.2f} x daqp.solve ({base[8][0] * 1e6:.1f} us), "
+          f"{best[0] / ws[8][0]:.2f} x DAQP's workspace solve "
+          f"({ws[8][0] * 1e6:.1f} us); clarabel step {results[('clarabel', 8)] * 1e6:.1f} us "
+          f"= {results[('clarabel', 8)] / base[8][0]:.1f} x")
 
 
 def bench_circle(quick):

@@ -32,13 +32,23 @@ the KKT conditions of the QP that was built must hold to ``kkt_tol`` (relative) 
 with the backend's own multipliers as a certificate, else with multipliers this module
 fits itself (non-negative least squares on the active set). An answer that fails raises
 :class:`~hhcctl.errors.SolverError` and never becomes a proposal.
+
+Speed: :class:`Controller` builds everything that depends only on T, the weights and the
+limits once, so that a step (:meth:`Controller.step`) is one product for the backend's
+vectors, the backend's solve, and one product for all residuals of the verification
+(rows divided by their tolerances: one maximum decides the limits, stationarity and dual
+feasibility, one dot product the complementarity). That fast test is stricter than the
+exact one (half the tolerances, the smallest KKT scale); an answer that does not pass it
+goes to the exact test, which decides. The step's figures (predicted loads, cost, active
+constraints, the verification figures) are computed when first asked for.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -46,11 +56,15 @@ from hhcctl.errors import InputError, SolverError
 from hhcctl.pipelines import defaults as _defaults
 from hhcctl.pipelines.solvers.base import QPProblem, Solution
 
-__all__ = ["ControlSpec", "ControlResult", "Controller", "solve_control", "verify",
+__all__ = ["ControlSpec", "ControlResult", "ControlStep", "Controller", "solve_control", "verify",
            "amplitudes", "reduction_pct", "control_groups", "CONSTRAINTS", "FORMS"]
 
 CONSTRAINTS = ("l1", "circle", "box")
 FORMS = ("four", "xpm")
+_MAX = np.maximum.reduce
+#: the fast check accepts at half the tolerances, so that rounding differences between it
+#: and the exact test (which then reports the figures) can never turn an accept around
+_FAST_MARGIN = 0.5
 _ROW = re.compile(r"^(?P<sig>[^.]+)\.(?P<n>\d+)(?P<cs>[cs]?)$")
 
 
@@ -223,6 +237,12 @@ def _thrust_row(rows):
 class Controller:
     """A controller for a fixed T, weights and limits; :meth:`step` solves for new loads.
 
+    Everything that depends only on T, the weights and the limits is built once here: the
+    QP's matrices (handed to the backend, which factorises what it can once), the affine
+    map from the step's inputs ``w = [F_k; gamma_k; 1]`` to every vector a step needs, and
+    the stacked matrix whose one product with ``[z; multipliers]`` gives all residuals the
+    verification checks. A step is then a handful of small matrix-vector products.
+
     Parameters
     ----------
     spec : ControlSpec
@@ -240,8 +260,11 @@ class Controller:
 
         self.spec = spec
         self.limit_tol, self.kkt_tol = float(limit_tol), float(kkt_tol)
+        if not (self.limit_tol >= 0 and self.kkt_tol > 0):
+            raise InputError("verification tolerances must be non-negative numbers")
         self._check_spec()
         self._build_template()
+        self._build_fused()
         backend = get_backend(solver)
         if self.qp.soc and not backend.SUPPORTS_SOC:
             raise InputError(f"solver {solver!r} cannot impose the circle limit (a "
@@ -324,6 +347,14 @@ class Controller:
             Hg.append(hg)
             names.append(name)
 
+        # the limits again, in gamma itself (L gamma <= d0 + Dg gamma_k), for verification
+        Lrows, d0, Dg = [], [], []
+
+        def lim(row_g, d, dg):
+            Lrows.append(row_g)
+            d0.append(d)
+            Dg.append(dg)
+
         zero_n = np.zeros(n)
         soc = []
         soc_names = []
@@ -331,26 +362,35 @@ class Controller:
             gl = [s.labels[i] for i in g]
             gname = "limit " + ("+".join(gl) if len(g) == 1 else
                                 re.sub(r"^theta_(\d+).*$", r"\1/rev", gl[0]))
+            if s.constraint == "circle" and len(g) > 1:
+                soc.append((g.copy(), float(s.delta)))
+                soc_names.append(gname)
+                continue
+            if s.constraint == "l1" and len(g) > 1:
+                # max over the sign patterns of sum(+-gamma_i) is sum |gamma_i|
+                signs = np.array(np.meshgrid(*[[1.0, -1.0]] * len(g))).reshape(len(g), -1).T
+                sign_rows = []
+                for sg in signs:
+                    rg = np.zeros(n)
+                    rg[g] = sg
+                    sign_rows.append(rg)
+            else:
+                sign_rows = []
+                for i in g:
+                    for sign in (1.0, -1.0):
+                        rg = np.zeros(n)
+                        rg[i] = sign
+                        sign_rows.append(rg)
+            for rg in sign_rows:
+                lim(rg, s.delta, zero_n)
             if s.constraint == "l1" and xpm:
                 row = np.zeros(nz)
                 row[g] = 1.0
                 row[n + g] = 1.0
                 add(row, s.delta, zero_n, gname)
-            elif s.constraint == "circle" and len(g) > 1:
-                soc.append((g.copy(), float(s.delta)))
-                soc_names.append(gname)
-            elif s.constraint == "l1" and len(g) > 1:
-                signs = np.array(np.meshgrid(*[[1.0, -1.0]] * len(g))).reshape(len(g), -1).T
-                for sg in signs:
-                    rg = np.zeros(n)
-                    rg[g] = sg
-                    add(rg @ E, s.delta, zero_n, gname)
             else:
-                for i in g:
-                    for sign in (1.0, -1.0):
-                        rg = np.zeros(n)
-                        rg[i] = sign
-                        add(rg @ E, s.delta, zero_n, gname)
+                for rg in sign_rows:
+                    add(rg @ E, s.delta, zero_n, gname)
         if xpm:
             for i in range(nzg):
                 row = np.zeros(nz)
@@ -362,6 +402,7 @@ class Controller:
                     rg = np.zeros(n)
                     rg[i] = sign
                     add(rg @ E, float(s.max_step), rg, f"step {s.labels[i]}")
+                    lim(rg, float(s.max_step), rg)
         if nt:
             for i in range(n):
                 for sign in (1.0, -1.0):
@@ -376,7 +417,12 @@ class Controller:
         self._Hg = np.array(Hg).reshape(ni, n)
         self.row_names = names
         self.soc_names = soc_names
-        # equality: thrust hold
+        nl = len(Lrows)
+        self._L = np.array(Lrows).reshape(nl, n)
+        self._d0 = np.array(d0, dtype=float)
+        self._Dg = np.array(Dg).reshape(nl, n)
+        # equality: thrust hold, each row scaled to a largest coefficient of 1 so that its
+        # residual reads in degrees
         self.thrust_index = _thrust_row(s.rows)
         A = np.zeros((0, nz))
         self._bg = np.zeros((0, n))
@@ -384,6 +430,10 @@ class Controller:
         if s.thrust == "hold":
             if self.thrust_index is not None:
                 a = T[self.thrust_index]
+                rho = float(np.abs(a).max())
+                if not rho > 0:
+                    raise InputError("thrust hold: T's Fz.0 row is zero")
+                a = a / rho
                 A = (a @ E)[None, :]
                 self._bg = a[None, :]                          # b = a . gamma_k
                 self._thrust_kind = "Fz"
@@ -392,24 +442,125 @@ class Controller:
                 self._bg = np.zeros((1, n))                    # b = 0
                 self._thrust_kind = "sum"
         b0 = np.zeros(A.shape[0])
-        self._steps_h = bool(np.any(self._Hg))
         self.qp = QPProblem(P=P, q=np.zeros(nz), A=A, b=b0, G=G, h=self._h0.copy(), soc=soc)
-        # stacked matrices for the verification's one-shot residuals
-        self._KT = np.hstack([A.T, G.T])
-        self._limit_mat = np.zeros((n, len(groups)))
-        for j, g in enumerate(groups):
-            self._limit_mat[g, j] = 1.0
         self._lam = lam
 
-    # -- one step ----------------------------------------------------------------------
-    def instance(self, F: np.ndarray, gamma_prev: np.ndarray):
-        """The QP vectors ``(q, h, b)`` for the current loads and controls."""
-        q = self._Q1 @ F - self._Q2 @ gamma_prev + self._qt
-        h = self._h0 + self._Hg @ gamma_prev if self._steps_h else self._h0
-        b = self._bg @ gamma_prev
-        return q, h, b
+    def _build_fused(self):
+        """The stacked matrices of a step.
 
-    def step(self, F: np.ndarray, gamma_prev: np.ndarray) -> ControlResult:
+        ``V = N w`` with ``w = [F_k; gamma_k; 1]`` gives, in this order (block lengths
+        nz, ni, nz, ne, ni, ne, nl):  ``-q | 0 | q | b | h | -b | d``, so that ``q`` and
+        ``[b; h]`` (what an active-set backend takes) are contiguous views. ``r = K u - V``
+        with ``u = [z; y_eq; y_ineq; y_soc]`` then gives, block for block, the stationarity
+        residual ``P z + q + A^T y_eq + G^T y_ineq - (cone terms)``, ``-y_ineq``, minus the
+        stationarity residual, ``A z - b``, ``G z - h``, ``b - A z`` and ``L gamma - d``:
+        the first three blocks must be <= 0 up to the KKT tolerance (|stationarity| and
+        dual feasibility at once), the last four <= 0 up to the limit tolerance.
+
+        The step's fast check multiplies ``[K, -N]`` (rows divided by their tolerance)
+        with ``x = [u; w]``, so that one product and one maximum decide both tests.
+        """
+        qp, T = self.qp, self.T
+        m, n = T.shape
+        nz, ne, ni = qp.nz, qp.A.shape[0], qp.G.shape[0]
+        nl = self._L.shape[0]
+        nsoc = sum(len(idx) + 1 for idx, _ in qp.soc)
+        nw = m + n + 1
+        Nq = np.hstack([self._Q1, -self._Q2, self._qt[:, None]])
+        Nb = np.hstack([np.zeros((ne, m)), self._bg, np.zeros((ne, 1))])
+        Nh = np.hstack([np.zeros((ni, m)), self._Hg, self._h0[:, None]])
+        Nd = np.hstack([np.zeros((nl, m)), self._Dg, self._d0[:, None]])
+        N = np.vstack([-Nq, np.zeros((ni, nw)), Nq, Nb, Nh, -Nb, Nd])
+        nu = nz + ne + ni + nsoc
+        S = np.zeros((nz, nu))                     # stationarity rows
+        S[:, :nz] = qp.P
+        S[:, nz:nz + ne] = qp.A.T
+        S[:, nz + ne:nz + ne + ni] = qp.G.T
+        k = nz + ne + ni
+        for idx, _rad in qp.soc:
+            S[idx, k + 1 + np.arange(len(idx))] = -1.0
+            k += len(idx) + 1
+        Dy = np.zeros((ni, nu))
+        Dy[:, nz + ne:nz + ne + ni] = -np.eye(ni)
+
+        def prim(M):
+            out = np.zeros((M.shape[0], nu))
+            out[:, :nz] = M
+            return out
+
+        K = np.vstack([S, Dy, -S, prim(qp.A), prim(qp.G), prim(-qp.A), prim(self._L @ self.E)])
+        self._N = np.ascontiguousarray(N)
+        self._K = np.ascontiguousarray(K)
+        self._dims = (m, n, nz, ne, ni, nl, nsoc, nu)
+        self._mn, self._F_shape, self._g_shape = (m, n), (m,), (n,)
+        o = 0
+        sl = {}
+        for name, size in (("-q", nz), ("0", ni), ("q", nz), ("b", ne), ("h", ni), ("-b", ne),
+                           ("d", nl)):
+            sl[name] = slice(o, o + size)
+            o += size
+        self._sl = sl
+        self._V = np.empty(N.shape[0])
+        # what the backend takes, q | b | h, from the rows of N that make them
+        i0 = sl["q"].start
+        self._N_solve = np.ascontiguousarray(N[i0:sl["h"].stop])
+        self._V_solve = np.empty(self._N_solve.shape[0])
+        self._q_view = self._V_solve[:nz]
+        self._bh_view = self._V_solve[nz:]
+        self._b_view = self._V_solve[nz:nz + ne]
+        self._h_view = self._V_solve[nz + ne:]
+        nkkt = sl["q"].stop
+        # the scale of the relative KKT residual: the objective's second-order term at
+        # the limits, or the gradient term |q| / sqrt(nz) where that is larger; a lower
+        # bound of the usual max(1, |q|_inf, |P| |z|), so the relative test is at least as
+        # strict as that one
+        self._kkt_scale0 = max(1.0, float(np.abs(qp.P).max()) * self.spec.delta)
+        self._inv_nz = 1.0 / nz
+        self._comp_div = max(self.spec.delta, 1.0)
+        # fast check: x = [u; w]; rows scaled by 1 / tolerance (KKT rows with the smallest
+        # scale, so passing it implies passing the exact test), then G z - h unscaled
+        self._x = np.zeros(nu + nw)
+        self._x[-1] = 1.0
+        self._w = self._x[nu:]
+        self._fast = (self.limit_tol > 0 and not qp.soc)
+        if self._fast:
+            rs = np.empty(K.shape[0])
+            rs[:nkkt] = 1.0 / (self.kkt_tol * self._kkt_scale0)
+            rs[nkkt:] = 1.0 / self.limit_tol
+            K2 = np.hstack([K, -N])
+            self._K2 = np.ascontiguousarray(np.vstack([K2 * rs[:, None], K2[sl["h"]]]))
+            self._r2 = np.empty(self._K2.shape[0])
+            self._r2_check = self._r2[:K.shape[0]]
+            self._r2_slack = self._r2[K.shape[0]:]
+            self._absy = np.empty(ni)
+            self._abss = np.empty(ni)
+            self._y_view = self._x[nz + ne:nz + ne + ni]
+            self._z_view = self._x[:nz]
+            self._z_shape, self._ys_shape = (nz,), (ne + ni,)
+            self._ys_view = self._x[nz:nz + ne + ni]
+            self._comp_bound = _FAST_MARGIN * self.kkt_tol * self._comp_div * self._kkt_scale0
+        self._nkkt = nkkt
+
+    # -- one step ----------------------------------------------------------------------
+    def _load(self, F, gamma_prev):
+        m, n = self._dims[0], self._dims[1]
+        if type(F) is not np.ndarray:
+            F = np.asarray(F, dtype=float)
+        if type(gamma_prev) is not np.ndarray:
+            gamma_prev = np.asarray(gamma_prev, dtype=float)
+        if F.shape != (m,) or gamma_prev.shape != (n,):
+            raise InputError(f"F must have {m} and gamma {n} values")
+        w = self._w
+        w[:m] = F
+        w[m:m + n] = gamma_prev
+        np.dot(self._N_solve, w, out=self._V_solve)
+
+    def instance(self, F: np.ndarray, gamma_prev: np.ndarray):
+        """The QP vectors ``(q, h, b)`` for the current loads and controls (copies)."""
+        self._load(F, gamma_prev)
+        return self._q_view.copy(), self._h_view.copy(), self._b_view.copy()
+
+    def step(self, F: np.ndarray, gamma_prev: np.ndarray) -> "ControlStep":
         """Build, solve and verify one controller step.
 
         Parameters
@@ -419,30 +570,286 @@ class Controller:
         gamma_prev : ndarray (n,)
             Current controls gamma_k, deg.
 
+        Returns
+        -------
+        ControlStep
+            The verified answer; everything beyond gamma and the solver figures
+            (predicted loads, cost, active constraints, the verification figures of an
+            answer that passed the fast check) is computed when first asked for.
+
         Raises
         ------
+        InputError
+            F or gamma_prev have the wrong length.
         SolverError
             The backend failed or its answer did not pass verification.
         """
         t0 = time.perf_counter()
-        F = np.asarray(F, dtype=float)
-        gamma_prev = np.asarray(gamma_prev, dtype=float)
-        if F.shape != (self.T.shape[0],) or gamma_prev.shape != (self.T.shape[1],):
-            raise InputError(f"F must have {self.T.shape[0]} and gamma {self.T.shape[1]} values")
-        q, h, b = self.instance(F, gamma_prev)
-        sol = self._session.solve(q, h, b)
-        gamma, check = verify(self, sol, q, h, b, gamma_prev)
+        # (the body of _load, inline: this is the hot path)
+        m, n = self._mn
+        if type(F) is not np.ndarray:
+            F = np.asarray(F, dtype=float)
+        if type(gamma_prev) is not np.ndarray:
+            gamma_prev = np.asarray(gamma_prev, dtype=float)
+        if F.shape != self._F_shape or gamma_prev.shape != self._g_shape:
+            raise InputError(f"F must have {m} and gamma {n} values")
+        w = self._w
+        w[:m] = F
+        w[m:m + n] = gamma_prev
+        np.dot(self._N_solve, w, out=self._V_solve)
+        sol = self._session.solve(self._q_view, self._h_view, self._b_view, self._bh_view)
+        report = self._fast_check(sol) if self._fast else None
+        if report is None:
+            report = self._certify(sol, np.dot(self._N, self._w, out=self._V))
         step_time = time.perf_counter() - t0
-        dg = gamma - gamma_prev
-        F_pred = F + self.T @ dg
-        thrust = None if self.thrust_index is None else float(self.T[self.thrust_index] @ dg)
-        cost = 0.5 * float(F_pred @ (self._wF * F_pred) + gamma @ (self._Wg * gamma)
-                           + dg @ (self._Wd * dg)) + self._lam * float(np.abs(dg).sum())
-        return ControlResult(gamma=gamma, gamma_prev=gamma_prev, F_prev=F, F_pred=F_pred,
-                             thrust_change_N=thrust, active=check.pop("active"),
-                             solver=sol.solver, status=sol.status, iterations=sol.iterations,
-                             solve_time_s=sol.solve_time_s, step_time_s=step_time,
-                             verification=check, cost=cost)
+        return ControlStep(self, self._w.copy(), sol, report, step_time)
+
+    # -- verification ------------------------------------------------------------------
+    def _fast_check(self, sol: Solution):
+        """The step's verification in one product: ``()`` if ``sol`` passes a test that
+        implies the exact one (its figures are then computed on demand), else None (the
+        exact test decides)."""
+        z = sol.z
+        if not sol.found or z is None or z.shape != self._z_shape:
+            return None
+        x = self._x
+        y = sol.y_stacked
+        if y is not None and y.shape == self._ys_shape:
+            self._ys_view[:] = y
+        elif sol.y_eq is not None and sol.y_ineq is not None \
+                and sol.y_ineq.shape == self._y_view.shape \
+                and sol.y_eq.shape == (self._dims[3],):
+            nz = self._dims[2]
+            x[nz:nz + self._dims[3]] = sol.y_eq
+            self._y_view[:] = sol.y_ineq
+        else:
+            return None
+        self._z_view[:] = z
+        np.dot(self._K2, x, out=self._r2)
+        if not _MAX(self._r2_check) <= _FAST_MARGIN:     # (NaN fails too)
+            return None
+        absy = np.abs(self._y_view, out=self._absy)
+        if not np.dot(absy, np.abs(self._r2_slack, out=self._abss)) <= self._comp_bound:
+            return None
+        return ()
+
+    def _certify(self, sol: Solution, V: np.ndarray):
+        """Verify ``sol`` against the step vectors ``V`` (layout of :meth:`_build_fused`).
+
+        Returns ``(limit_violation, kkt_residual, method)``.
+
+        Raises
+        ------
+        SolverError
+            No answer, a limit violated, or KKT residuals too large.
+        """
+        qp = self.qp
+        m, n, nz, ne, ni, nl, nsoc, nu = self._dims
+        z = sol.z
+        name = sol.solver
+        if not sol.found or z is None or np.shape(z) != (nz,):
+            raise SolverError(f"{name} found no solution (status: {sol.status})")
+        z = np.asarray(z, dtype=float)
+        u = np.zeros(nu)
+        u[:nz] = z
+        have_duals = True
+        if sol.y_stacked is not None and np.shape(sol.y_stacked) == (ne + ni,):
+            u[nz:nz + ne + ni] = sol.y_stacked
+        elif sol.y_ineq is not None and sol.y_eq is not None \
+                and np.shape(sol.y_ineq) == (ni,) and np.shape(sol.y_eq) == (ne,):
+            u[nz:nz + ne] = sol.y_eq
+            u[nz + ne:nz + ne + ni] = sol.y_ineq
+        else:
+            have_duals = False
+        if nsoc:
+            k = nz + ne + ni
+            if sol.y_soc is not None and len(sol.y_soc) == len(qp.soc):
+                for (idx, _rad), ys in zip(qp.soc, sol.y_soc):
+                    if np.shape(ys) != (len(idx) + 1,):
+                        have_duals = False
+                        break
+                    u[k:k + len(idx) + 1] = ys
+                    k += len(idx) + 1
+            else:
+                have_duals = False
+        if not have_duals:
+            u[nz:] = 0.0
+        r = self._K @ u - V
+        sl = self._sl
+        # 1. limits, in gamma itself whatever the formulation (and the QP's own rows)
+        lim = r[sl["b"].start:]
+        viol = float(lim.max()) if lim.size else -math.inf
+        if nsoc:
+            gamma = self.E @ z
+            for idx, rad in qp.soc:
+                viol = max(viol, math.sqrt(float(gamma[idx] @ gamma[idx])) - rad)
+        if not viol <= self.limit_tol:          # (NaN fails too)
+            raise SolverError(f"{name}: answer violates the limits by {viol:.3g} deg "
+                              f"(allowed {self.limit_tol:g}); no proposal")
+        # 2. KKT of the QP that was built
+        q = V[sl["q"]]
+        scale = max(self._kkt_scale0, math.sqrt(float(q @ q) * self._inv_nz))
+        residual, method = math.inf, "certificate"
+        if have_duals:
+            lin = float(r[:self._nkkt].max())       # |stationarity|, dual feasibility
+            comp = float(np.abs(u[nz + ne:nz + ne + ni]) @ np.abs(r[sl["h"]]))
+            k = nz + ne + ni
+            for idx, rad in qp.soc:
+                ys = u[k:k + len(idx) + 1]
+                comp += abs(float(ys[0] * rad + ys[1:] @ z[idx]))
+                lin = max(lin, math.sqrt(float(ys[1:] @ ys[1:])) - float(ys[0]))
+                k += len(idx) + 1
+            # sum_i |y_i s_i| bounds every product, as the per-constraint test would
+            residual = max(lin, comp / self._comp_div) / scale
+        if not residual <= self.kkt_tol:
+            method = "fitted multipliers"
+            residual = self._fitted_residual(z, V) / scale
+        if not residual <= self.kkt_tol:
+            raise SolverError(f"{name} reported {sol.status!r} but the answer is not optimal: "
+                              f"KKT residual {residual:.3g} (allowed {self.kkt_tol:g}); "
+                              "no proposal")
+        return max(viol, 0.0), residual, method
+
+    def _fitted_residual(self, z, V):
+        """Stationarity residual with multipliers fitted on the active set (absolute)."""
+        qp = self.qp
+        grad = qp.P @ z + V[self._sl["q"]]
+        slack = V[self._sl["h"]] - qp.G @ z
+        act_tol = 1e-7 * max(1.0, self.spec.delta)
+        act = slack <= act_tol
+        cols = [qp.A.T, qp.G[act].T]
+        for idx, rad in qp.soc:
+            nrm = float(np.linalg.norm(z[idx]))
+            if rad - nrm <= act_tol and nrm > 0:
+                c = np.zeros(qp.nz)
+                c[idx] = z[idx] / nrm
+                cols.append(c[:, None])
+        M = np.hstack(cols)
+        free = np.zeros(M.shape[1], dtype=bool)
+        free[:qp.A.shape[0]] = True
+        mult = _nnls(M, -grad, free) if M.shape[1] else np.zeros(0)
+        return float(np.max(np.abs(grad + M @ mult)))
+
+    def active_names(self, z: np.ndarray, h: np.ndarray) -> list:
+        """Constraints at their bound for the answer ``z`` (with right-hand side ``h``),
+        named in gamma space."""
+        qp, spec = self.qp, self.spec
+        slack = h - qp.G @ z
+        gamma = self.E @ z
+        act_tol = 1e-7 * max(1.0, spec.delta)
+        act_names = []
+        for nm, sl in zip(self.row_names, slack):
+            if sl <= act_tol and nm not in ("x>=0", "min-adjust") and nm not in act_names:
+                act_names.append(nm)
+        for (idx, rad), nm in zip(qp.soc, self.soc_names):
+            if rad - float(np.linalg.norm(gamma[idx])) <= act_tol:
+                act_names.append(nm)
+        if spec.constraint == "l1" and spec.form == "xpm":
+            # the x+/x- rows are at their bound whenever sum(x+ + x-) is; report by gamma
+            act_names = [nm for nm in act_names if not nm.startswith("limit")]
+            for j, g in enumerate(self.groups):
+                if spec.delta - float(np.abs(gamma[g]).sum()) <= act_tol:
+                    act_names.insert(j, self.row_names[j])
+        if self._thrust_kind:
+            act_names.append("thrust hold")
+        return act_names
+
+
+class ControlStep:
+    """A verified controller answer, as :meth:`Controller.step` returns it.
+
+    Has the attributes of :class:`ControlResult`; all but ``gamma``, the solver figures
+    and the verification figures are computed on first access (a step on the rig's
+    hot path needs none of them). Pickling gives a plain :class:`ControlResult`.
+    """
+
+    __slots__ = ("_ctrl", "_w", "_sol", "_report", "step_time_s", "_gamma", "_active")
+
+    def __init__(self, ctrl, w, sol, report, step_time):
+        self._ctrl, self._w, self._sol = ctrl, w, sol
+        self._report = report            # () when the fast check passed: figures on demand
+        self.step_time_s = step_time
+        self._gamma = None
+        self._active = None
+
+    @property
+    def gamma(self) -> np.ndarray:
+        if self._gamma is None:
+            self._gamma = self._ctrl.E @ self._sol.z
+        return self._gamma
+
+    @property
+    def gamma_prev(self) -> np.ndarray:
+        m, n = self._ctrl._dims[:2]
+        return self._w[m:m + n].copy()
+
+    @property
+    def F_prev(self) -> np.ndarray:
+        return self._w[:self._ctrl._dims[0]].copy()
+
+    @property
+    def F_pred(self) -> np.ndarray:
+        return self.F_prev + self._ctrl.T @ (self.gamma - self.gamma_prev)
+
+    @property
+    def thrust_change_N(self):
+        i = self._ctrl.thrust_index
+        return None if i is None else float(self._ctrl.T[i] @ (self.gamma - self.gamma_prev))
+
+    @property
+    def active(self) -> list:
+        if self._active is None:
+            c = self._ctrl
+            h = c._N[c._sl["h"]] @ self._w
+            self._active = c.active_names(self._sol.z, h)
+        return self._active
+
+    @property
+    def solver(self) -> str:
+        return self._sol.solver
+
+    @property
+    def status(self) -> str:
+        return self._sol.status
+
+    @property
+    def iterations(self) -> int:
+        return int(self._sol.iterations)
+
+    @property
+    def solve_time_s(self) -> float:
+        return float(self._sol.solve_time_s)
+
+    @property
+    def verification(self) -> dict:
+        """``limit_violation`` (deg), ``kkt_residual`` (relative), ``method``."""
+        if not self._report:
+            c = self._ctrl
+            self._report = c._certify(self._sol, c._N @ self._w)
+        viol, residual, method = self._report
+        return {"limit_violation": viol, "kkt_residual": residual, "method": method}
+
+    @property
+    def cost(self) -> float:
+        c = self._ctrl
+        F_pred, gamma = self.F_pred, self.gamma
+        dg = gamma - self.gamma_prev
+        return 0.5 * float(F_pred @ (c._wF * F_pred) + gamma @ (c._Wg * gamma)
+                           + dg @ (c._Wd * dg)) + c._lam * float(np.abs(dg).sum())
+
+    def to_result(self) -> ControlResult:
+        """The plain (picklable) :class:`ControlResult`."""
+        return ControlResult(gamma=self.gamma.copy(), gamma_prev=self.gamma_prev,
+                             F_prev=self.F_prev, F_pred=self.F_pred,
+                             thrust_change_N=self.thrust_change_N, active=list(self.active),
+                             solver=self.solver, status=self.status,
+                             iterations=self.iterations, solve_time_s=self.solve_time_s,
+                             step_time_s=float(self.step_time_s),
+                             verification=self.verification, cost=self.cost)
+
+    def __reduce__(self):
+        r = self.to_result()
+        return (ControlResult, tuple(getattr(r, f.name) for f in fields(ControlResult)))
 
 
 def _nnls(M: np.ndarray, d: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -476,90 +883,29 @@ def _nnls(M: np.ndarray, d: np.ndarray, free: np.ndarray) -> np.ndarray:
 def verify(ctrl: Controller, sol: Solution, q, h, b, gamma_prev):
     """Check a backend's answer independently; return ``(gamma, report)``.
 
+    ``q, h, b`` are the QP vectors the answer is for (``ctrl.instance(F, gamma_prev)``);
+    the test is the exact one of :meth:`Controller.step`.
+
     Raises
     ------
     SolverError
         No answer, a limit violated by more than ``limit_tol``, or KKT residuals above
         ``kkt_tol`` with the backend's multipliers and with fitted ones.
     """
-    spec, qp = ctrl.spec, ctrl.qp
-    name = sol.solver
-    if not sol.found or sol.z is None or sol.z.shape != (qp.nz,) \
-            or not np.all(np.isfinite(sol.z)):
-        raise SolverError(f"{name} found no solution (status: {sol.status})")
-    z = sol.z
-    gamma = ctrl.E @ z
-    delta = spec.delta
-    # 1. limits, in gamma itself, whatever the formulation
-    if spec.constraint == "box":
-        viol = float(np.max(np.abs(gamma)) - delta)
-    elif spec.constraint == "circle":
-        viol = float(np.max(np.sqrt((gamma ** 2) @ ctrl._limit_mat)) - delta)
-    else:
-        viol = float(np.max(np.abs(gamma) @ ctrl._limit_mat) - delta)
-    if spec.max_step is not None:
-        viol = max(viol, float(np.max(np.abs(gamma - gamma_prev) - spec.max_step)))
-    if qp.A.shape[0]:
-        viol = max(viol, float(np.max(np.abs(qp.A @ z - b)
-                                      / np.maximum(1.0, np.abs(qp.A).max(axis=1)))))
-    if viol > ctrl.limit_tol:
-        raise SolverError(f"{name}: answer violates the limits by {viol:.3g} deg "
-                          f"(allowed {ctrl.limit_tol:g}); no proposal")
-    # 2. KKT of the QP that was built
-    slack = h - qp.G @ z
-    grad = qp.P @ z + q
-    scale = max(1.0, float(np.abs(q).max(initial=0.0)),
-                float(np.abs(qp.P).max()) * max(delta, float(np.abs(z).max(initial=0.0))))
-    act_tol = 1e-7 * max(1.0, delta)
-    residual, method = np.inf, "certificate"
-    if sol.y_ineq is not None and sol.y_eq is not None \
-            and sol.y_ineq.shape == slack.shape and sol.y_eq.shape == b.shape \
-            and (not qp.soc or sol.y_soc is not None):
-        r = grad + ctrl._KT @ np.concatenate([sol.y_eq, sol.y_ineq])
-        comp = float(np.max(np.abs(sol.y_ineq * slack), initial=0.0))
-        dual_inf = float(max(0.0, -np.min(sol.y_ineq, initial=0.0)))
-        for (idx, rad), u in zip(qp.soc, sol.y_soc or []):
-            r[idx] -= u[1:]
-            comp = max(comp, abs(float(u[0] * rad + u[1:] @ z[idx])))
-            dual_inf = max(dual_inf, float(np.linalg.norm(u[1:]) - u[0]))
-        residual = max(float(np.max(np.abs(r))), comp / max(delta, 1.0), dual_inf) / scale
-    if not residual <= ctrl.kkt_tol:
-        method = "fitted multipliers"
-        act = slack <= act_tol
-        cols = [qp.A.T, qp.G[act].T]
-        for idx, rad in qp.soc:
-            nrm = float(np.linalg.norm(z[idx]))
-            if rad - nrm <= act_tol and nrm > 0:
-                c = np.zeros(qp.nz)
-                c[idx] = z[idx] / nrm
-                cols.append(c[:, None])
-        M = np.hstack(cols)
-        free = np.zeros(M.shape[1], dtype=bool)
-        free[:qp.A.shape[0]] = True
-        mult = _nnls(M, -grad, free) if M.shape[1] else np.zeros(0)
-        residual = float(np.max(np.abs(grad + M @ mult))) / scale
-    if not residual <= ctrl.kkt_tol:
-        raise SolverError(f"{name} reported {sol.status!r} but the answer is not optimal: "
-                          f"KKT residual {residual:.3g} (allowed {ctrl.kkt_tol:g}); "
-                          "no proposal")
-    # active constraints, named in gamma space
-    act_names = []
-    for nm, sl in zip(ctrl.row_names, slack):
-        if sl <= act_tol and nm not in ("x>=0", "min-adjust") and nm not in act_names:
-            act_names.append(nm)
-    for (idx, rad), nm in zip(qp.soc, ctrl.soc_names):
-        if rad - float(np.linalg.norm(z[idx])) <= act_tol:
-            act_names.append(nm)
-    if spec.constraint == "l1" and spec.form == "xpm":
-        # the x+/x- rows are at their bound whenever sum(x+ + x-) is; report by gamma
-        act_names = [nm for nm in act_names if not nm.startswith("limit")]
-        for j, g in enumerate(ctrl.groups):
-            if delta - float(np.abs(gamma[g]).sum()) <= act_tol:
-                act_names.insert(j, ctrl.row_names[j])
-    if ctrl._thrust_kind:
-        act_names.append("thrust hold")
-    return gamma, {"limit_violation": max(viol, 0.0), "kkt_residual": residual,
-                   "method": method, "active": act_names}
+    gamma_prev = np.asarray(gamma_prev, dtype=float)
+    q, h, b = (np.asarray(v, dtype=float) for v in (q, h, b))
+    sl = ctrl._sl
+    V = np.zeros_like(ctrl._V)
+    V[sl["-q"]] = -q
+    V[sl["q"]] = q
+    V[sl["b"]] = b
+    V[sl["h"]] = h
+    V[sl["-b"]] = -b
+    V[sl["d"]] = ctrl._d0 + ctrl._Dg @ gamma_prev
+    viol, residual, method = ctrl._certify(sol, V)
+    z = np.asarray(sol.z, dtype=float)
+    return ctrl.E @ z, {"limit_violation": viol, "kkt_residual": residual,
+                        "method": method, "active": ctrl.active_names(z, h)}
 
 
 def solve_control(spec: ControlSpec, F: np.ndarray, gamma_prev: np.ndarray,
@@ -567,6 +913,6 @@ def solve_control(spec: ControlSpec, F: np.ndarray, gamma_prev: np.ndarray,
                   limit_tol: float = 1e-9, kkt_tol: float = 1e-6) -> ControlResult:
     """Build, solve and verify one controller step (see :class:`Controller`)."""
     t0 = time.perf_counter()
-    res = Controller(spec, solver, options, limit_tol, kkt_tol).step(F, gamma_prev)
+    res = Controller(spec, solver, options, limit_tol, kkt_tol).step(F, gamma_prev).to_result()
     res.step_time_s = time.perf_counter() - t0
     return res

@@ -2,8 +2,9 @@
 
 One module per backend; each exposes ``NAME``, ``SUPPORTS_SOC`` and a ``Session`` class
 built from a :class:`~hhcctl.pipelines.solvers.base.QPProblem` whose
-``.solve(q, h, b) -> Solution`` solves it for new vectors (the matrices stay fixed, so a
-controller that steps with a fixed T reuses the factorised setup where the backend can).
+``.solve(q, h, b, bh=None) -> Solution`` solves it for new vectors (the matrices stay
+fixed, so a controller that steps with a fixed T reuses the factorised setup where the
+backend can; ``bh``, when given, is ``[b; h]`` stacked, for backends that take them so).
 
 The registry fills itself from the imports that succeed: ``clarabel`` (through Clarabel's
 own API, so the cone form is available), ``daqp`` (DAQP's own API), ``interior-point``

@@ -50,7 +50,7 @@ class QPProblem:
         return self.P.shape[0]
 
 
-@dataclass
+@dataclass(slots=True)
 class Solution:
     """What a backend found.
 
@@ -68,6 +68,8 @@ class Solution:
         Cone duals ``(u0, u1...)`` per cone.
     iterations : int
     solve_time_s : float
+    y_stacked : ndarray or None
+        ``[y_eq; y_ineq]`` in one array, where the backend has it so (saves a copy).
     """
 
     solver: str
@@ -79,3 +81,4 @@ class Solution:
     y_soc: list | None = None
     iterations: int = 0
     solve_time_s: float = 0.0
+    y_stacked: np.ndarray | None = None

@@ -70,7 +70,7 @@ class Session:
         self._solver = None
         self._b_all = np.concatenate([problem.b, problem.h, self._soc_b])
 
-    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray) -> Solution:
+    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray, bh=None) -> Solution:
         """Solve for new ``q``, ``h`` and ``b`` (same matrices)."""
         clarabel = self._clarabel
         bc = self._b_all

@@ -3,6 +3,11 @@
 Rows are stacked as ``[A; G]`` with ``sense = 5`` (equality) on the first ``ne``. DAQP's
 multipliers ``lam`` satisfy ``P z + q + [A; G]^T lam = 0`` and are non-negative on active
 upper bounds, which is this package's convention as it stands.
+
+A session holds one ``daqp.Model`` (DAQP's workspace API): the problem is set up once,
+and a step only hands the new ``q`` and bounds to ``Model.update`` and calls
+``Model.solve``, with the constraint sense reset each time so that every step starts
+from the empty active set (the answer does not depend on the steps before it).
 """
 
 from __future__ import annotations
@@ -19,15 +24,25 @@ SUPPORTS_SOC = False
 
 _BIG = 1e30
 
+#: DAQP's primal tolerance (its default 1e-6 lets inactive rows be violated by that much;
+#: verification wants the limits to 1e-9)
+TIGHT = {"primal_tol": 1e-11}
+
+_STATUS = {1: "exitflag 1"}
+_EMPTY = np.zeros(0)
+_EMPTY.flags.writeable = False
+
 
 class Session:
-    """A DAQP setup for one problem structure.
+    """A DAQP workspace for one problem structure.
 
     Parameters
     ----------
     problem : QPProblem
     options : dict, optional
-        Keyword settings of ``daqp.solve`` (``primal_tol``, ``eps_prox``, ...).
+        DAQP settings (``primal_tol``, ``eps_prox``, ...); default :data:`TIGHT`, plus a
+        forced proximal iteration when ``P`` is singular. Pass ``{}`` for DAQP's own
+        defaults.
     """
 
     def __init__(self, problem: QPProblem, options: dict | None = None):
@@ -36,37 +51,55 @@ class Session:
         if problem.soc:
             raise SolverError("daqp does not handle second-order cones (the circle form); "
                               "use --solver clarabel")
-        self._daqp = daqp
-        self._ne = problem.A.shape[0]
-        self._H = np.ascontiguousarray(problem.P, dtype=float)
-        self._M = np.ascontiguousarray(np.vstack([problem.A, problem.G]), dtype=float)
-        m = self._M.shape[0]
-        self._sense = np.zeros(m, dtype=np.int32)
-        self._sense[:self._ne] = 5
-        self._bu = np.empty(m)
+        self._ne = ne = problem.A.shape[0]
+        H = np.ascontiguousarray(problem.P, dtype=float)
+        M = np.ascontiguousarray(np.vstack([problem.A, problem.G]), dtype=float)
+        m = M.shape[0]
+        self._sense0 = np.zeros(m, dtype=np.int32)
+        self._sense0[:ne] = 5
+        self._bu = np.concatenate([problem.b, problem.h]).astype(float)
         self._bl = np.full(m, -_BIG)
-        self._options = dict(options or {})
-        if options is None and self._H.size:
-            ev = np.linalg.eigvalsh(self._H)
+        self._bl[:ne] = problem.b
+        settings = dict(TIGHT) if options is None else dict(options)
+        if options is None and H.size:
+            ev = np.linalg.eigvalsh(H)
             if ev[0] <= 1e-8 * max(ev[-1], 1e-300):
                 # singular H (the x+/x- form): DAQP's automatic regularisation stalls on
                 # it, the forced proximal iteration converges to the exact optimum
-                self._options["eps_prox"] = 1e-6
+                settings["eps_prox"] = 1e-6
+        self._model = daqp.Model()
+        try:
+            self._model.settings = settings
+            flag, _t = self._model.setup(H, np.asarray(problem.q, float), M, self._bu,
+                                         self._bl, self._sense0.copy())
+        except Exception as exc:
+            raise SolverError(f"daqp setup failed: {exc}") from exc
+        if flag < 0:
+            raise SolverError(f"daqp setup failed (exitflag {flag})")
 
-    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray) -> Solution:
+    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray,
+              bh: np.ndarray | None = None) -> Solution:
+        """Solve for new ``q``, ``h`` and ``b``; ``bh`` is ``[b; h]`` if the caller has it."""
         ne = self._ne
-        self._bu[:ne] = b
-        self._bu[ne:] = h
-        self._bl[:ne] = b
+        if bh is None:
+            bu = self._bu
+            bu[:ne] = b
+            bu[ne:] = h
+        else:
+            bu = bh
+        model = self._model
         t0 = time.perf_counter()
         try:
-            x, _fval, flag, info = self._daqp.solve(self._H, np.asarray(q, float), self._M,
-                                                    self._bu, self._bl, self._sense,
-                                                    **self._options)
+            if ne:
+                self._bl[:ne] = b
+                model.update(f=q, bupper=bu, blower=self._bl, sense=self._sense0)
+            else:
+                model.update(f=q, bupper=bu, sense=self._sense0)
+            x, _fval, flag, info = model.solve()
         except Exception as exc:
             raise SolverError(f"daqp failed: {exc}") from exc
         elapsed = time.perf_counter() - t0
-        lam = np.asarray(info["lam"], dtype=float)
-        return Solution(solver=NAME, found=flag == 1, status=f"exitflag {flag}",
-                        z=np.asarray(x, dtype=float), y_eq=lam[:ne], y_ineq=lam[ne:],
-                        iterations=int(info.get("iterations", 0)), solve_time_s=elapsed)
+        lam = info["lam"]
+        return Solution(NAME, flag == 1, _STATUS.get(flag) or f"exitflag {flag}", x,
+                        lam[:ne] if ne else _EMPTY, lam[ne:] if ne else lam, None,
+                        info["iterations"], elapsed, lam)

@@ -51,7 +51,7 @@ class Session:
         self.max_iter = int(opts.get("max_iter", 60))
         self._p = problem
 
-    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray) -> Solution:
+    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray, bh=None) -> Solution:
         t0 = time.perf_counter()
         P, A, G = self._p.P, self._p.A, self._p.G
         nz, ne, ni = P.shape[0], A.shape[0], G.shape[0]

@@ -42,7 +42,7 @@ class _Session:
         self._p = problem
         self._options = TIGHT.get(self.solver, {}) if options is None else dict(options)
 
-    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray) -> Solution:
+    def solve(self, q: np.ndarray, h: np.ndarray, b: np.ndarray, bh=None) -> Solution:
         import qpsolvers
 
         p = self._p
