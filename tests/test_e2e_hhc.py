@@ -1,0 +1,239 @@
+"""HHC end to end on the plant: the source paper's S4 forward-flight case, and its failed
+4/rev hall test.
+
+``hart2-forward-flight`` (mu = 0.318, shaft -8.7 deg, trimmed as the paper's S4 case):
+20 random HHC points within the limit (``hhcctl excite --mode hhc``), one recording each
+(``hhcctl simulate --hhc``), T identified from the hub loads at 4/rev (``hhcctl identify
+--mode hhc --hub --harmonics 4``), then three solve / apply / record steps with the l1 and
+with the circle limit. The paper's simulation reduced Fz 4/rev by 90 % with each harmonic
+limited below 10 deg.
+
+Which limit the plant supports (docs/plant.md, "Counts"): the balance channels' ranges
+are sized for the baseline plus about 0.3 deg of HHC authority (headroom 2), so random
+HHC points of up to 0.5 deg per harmonic stay in range and 1 deg over-ranges (the
+recordings saturate). The paper's 10 deg cannot be recorded here; nor does it matter:
+
+* with the paper's S4 rows (Fz, Mx, My at 4/rev; 6 rows, 8 controls) the optimum needs
+  only about 0.15 deg per harmonic, so a limit of 0.5 deg is never active. The test uses
+  0.1 deg, where both limit forms bind on 2/rev and 3/rev, and still asserts the paper's
+  90 % (the plant gives about 98 % with l1 and 99 % with the circle);
+* with the hover test's rows (Fx, Fy, Fz, Mx at 4/rev, 8 x 8) the controller trades the
+  10 N of Fz against the 80 N of Fx and Fy (equal weights): within 0.5 deg even the exact
+  T's constrained optimum leaves Fz at about 83 % reduction (90 % needs about 1 deg, out
+  of the balance range). That case asserts what it gives — the optimum of the exact T
+  within the limit, reached by the identified T (measured 80-86 % on Fz, the objective's
+  norm within 10 % of the exact optimum's) — and that 90 % is out of reach there.
+
+``paper-hover-hhc`` with the hall's recirculation on: the 4/rev coefficients wander over
+tens of revolutions and never settle (the paper's failed 4/rev test), so identification
+refuses the whole set and names every recording; the same points with the recirculation
+off (the 50 Hz pickup still on) identify.
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("hhcctl.hil.simulate")
+
+from hhcctl.cli import cli  # noqa: E402
+from hhcctl.formats.recording import open_recording  # noqa: E402
+from hhcctl.hil.plant import RotorPlant, jacobian  # noqa: E402
+from hhcctl.hil.scenarios import load_scenario  # noqa: E402
+from hhcctl.hil.simulate import simulate  # noqa: E402
+from hhcctl.pipelines.analysis import analyze  # noqa: E402
+from hhcctl.pipelines.controller import ControlSpec, solve_control  # noqa: E402
+from hhcctl.pipelines.identification import row_labels  # noqa: E402
+from hhcctl.pipelines.proposal import Proposal  # noqa: E402
+from hhcctl.pipelines.tmatrix import control_labels  # noqa: E402
+
+SCENARIO = "hart2-forward-flight"
+S4_SIGNALS = ["Fz", "Mx", "My"]
+HOVER_SIGNALS = ["Fx", "Fy", "Fz", "Mx"]
+ALL = ["Fx", "Fy", "Fz", "Mx", "My"]
+REVS = 32
+
+
+def _run(*args):
+    r = CliRunner().invoke(cli, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def _hhc_arg(hhc_deg: dict) -> str:
+    return ",".join(f"{n}:{c!r}:{s!r}" for n, (c, s) in sorted(hhc_deg.items()))
+
+
+def _amplitudes(path) -> dict:
+    """Measured 4/rev hub-load amplitudes of a recording (N, N m)."""
+    a = analyze(path, harmonics=(4,), signals=ALL, hub=True)
+    assert a.steady, a.unsteady()
+    return {s: a.amplitude(s, 4) for s in ALL}
+
+
+def _in_range(path) -> bool:
+    return not np.any(open_recording(path).status & 1)
+
+
+def _identify(d, signals, limit, seed):
+    """excite -> simulate each point -> identify, all through the CLI."""
+    _run("excite", "--mode", "hhc", "--limit", limit, "--points", 20, "--seed", seed,
+         "-o", d / "schedule.json")
+    schedule = json.loads((d / "schedule.json").read_text())
+    files = []
+    for j, controls in enumerate(schedule["controls"]):
+        path = d / f"id_{j:02d}.tdx"
+        _run("simulate", "--scenario", SCENARIO, "--hhc", _hhc_arg(controls["hhc_deg"]),
+             "--revs", REVS, "--seed", 100 + j, "-o", path)
+        files.append(path)
+    assert all(_in_range(f) for f in files)
+    _run("identify", *files, "--mode", "hhc", "--hub", "--signals", ",".join(signals),
+         "--harmonics", "4", "-o", d / "T.json")
+    base = d / "base.tdx"
+    _run("simulate", "--scenario", SCENARIO, "--revs", REVS, "--seed", 1, "-o", base)
+    return d / "T.json", base
+
+
+def _steps(d, tmatrix, base, limit, constraint, n_steps=3):
+    """solve -> apply (simulate at the proposed HHC) -> record, n_steps times."""
+    current, out = base, []
+    for k in range(n_steps):
+        prop = d / f"proposal_{constraint}_{k}.json"
+        _run("solve", "--tmatrix", tmatrix, current, "--limit", limit, "--constraint",
+             constraint, "-o", prop)
+        p = Proposal.load(prop)
+        current = d / f"step_{constraint}_{k}.tdx"
+        _run("simulate", "--scenario", SCENARIO, "--hhc", _hhc_arg(p.controls_dict()["hhc_deg"]),
+             "--revs", REVS, "--seed", 200 + k, "-o", current)
+        assert _in_range(current)
+        out.append((p, _amplitudes(current)))
+    return out
+
+
+def _reduction(before, after, signals):
+    return {s: 100.0 * (1.0 - after[s] / before[s]) for s in signals}
+
+
+def _norm(amps, signals):
+    return float(np.sqrt(sum(amps[s] ** 2 for s in signals)))
+
+
+def _check_limits(p: Proposal, limit, constraint):
+    g = np.asarray(p.gamma_deg).reshape(4, 2)
+    size = np.abs(g).sum(axis=1) if constraint == "l1" else np.hypot(g[:, 0], g[:, 1])
+    assert size.max() <= limit + 1e-9
+    return [a for a in p.active_constraints if a.startswith("limit")]
+
+
+@pytest.fixture(scope="module")
+def s4(tmp_path_factory):
+    """The paper's S4 rows at 0.1 deg: identification once, then both limit forms."""
+    d = tmp_path_factory.mktemp("hhc_s4")
+    limit = 0.1
+    tmatrix, base = _identify(d, S4_SIGNALS, limit, seed=5)
+    runs = {c: _steps(d, tmatrix, base, limit, c) for c in ("l1", "circle")}
+    return limit, _amplitudes(base), runs
+
+
+@pytest.mark.parametrize("constraint", ["l1", "circle"])
+def test_s4_rows_reduce_fz_4rev_by_the_papers_90_percent(s4, constraint):
+    limit, a0, runs = s4
+    assert 9.0 < a0["Fz"] < 11.5                       # the scenario's baseline 4/rev Fz
+    for k, (p, amps) in enumerate(runs[constraint]):
+        active = _check_limits(p, limit, constraint)
+        assert "limit 2/rev" in active                   # the limit binds: a real test of it
+        red = _reduction(a0, amps, S4_SIGNALS)
+        assert red["Fz"] >= 90.0, f"step {k}: Fz 4/rev reduced by {red['Fz']:.1f} %"
+        assert red["Mx"] >= 50.0 and red["My"] >= 50.0, red
+    # the steps after the first keep the reduction (identified T near the true one)
+    final = _reduction(a0, runs[constraint][-1][1], S4_SIGNALS)
+    assert final["Fz"] >= 95.0, final
+
+
+def test_s4_circle_limit_does_better_than_l1(s4):
+    """The exact amplitude limit allows more 2/rev than the diamond: lower loads."""
+    limit, a0, runs = s4
+    l1 = _norm(runs["l1"][-1][1], S4_SIGNALS)
+    circle = _norm(runs["circle"][-1][1], S4_SIGNALS)
+    assert circle < 0.8 * l1, (circle, l1)
+
+
+@pytest.fixture(scope="module")
+def hover(tmp_path_factory):
+    """The hover test's rows at 0.5 deg (the largest HHC the balance ranges record)."""
+    d = tmp_path_factory.mktemp("hhc_hover")
+    limit = 0.5
+    tmatrix, base = _identify(d, HOVER_SIGNALS, limit, seed=6)
+    return d, limit, tmatrix, base
+
+
+@pytest.mark.parametrize("constraint", ["l1", "circle"])
+def test_hover_rows_reach_the_exact_optimum_within_the_balance_range(hover, constraint):
+    """Fx, Fy, Fz, Mx at 4/rev with 0.5 deg: what the exact T allows, and no more."""
+    d, limit, tmatrix, base = hover
+    a0 = _amplitudes(base)
+    # the exact T's constrained optimum (linearised at the trim) for the same cost
+    plant = RotorPlant(SCENARIO)
+    rows = row_labels(HOVER_SIGNALS, [4])
+    T = jacobian(SCENARIO, plant.controls, rows, mode="hhc")
+    steady = plant.steady_harmonics()
+    F0 = np.array([steady[r] for r in rows])
+    best = solve_control(ControlSpec("hhc", control_labels("hhc"), rows, T, limit,
+                                     constraint=constraint, thrust="free"), F0, np.zeros(8))
+    best_fz = 100 * (1 - np.hypot(*best.F_pred[4:6]) / np.hypot(*F0[4:6]))
+    assert best_fz < 90.0                         # the paper's 90 % is out of reach here
+    best_norm = float(np.linalg.norm(best.F_pred))
+    for k, (p, amps) in enumerate(_steps(d, tmatrix, base, limit, constraint, 2)):
+        assert _check_limits(p, limit, constraint)
+        red = _reduction(a0, amps, HOVER_SIGNALS)
+        assert red["Fz"] >= best_fz - 5.0, (red, best_fz)
+        # measured objective within 10 % of the exact-T optimum's prediction
+        assert _norm(amps, HOVER_SIGNALS) <= 1.1 * best_norm, (amps, best_norm)
+        assert _norm(amps, HOVER_SIGNALS) <= 0.5 * _norm(a0, HOVER_SIGNALS)
+
+
+def _hall_points():
+    from hhcctl.pipelines.excitation import make_schedule
+
+    return make_schedule("hhc", 0.2, 10, seed=3).points
+
+
+def test_identification_refuses_the_unsteady_hall_set_and_names_the_recordings(tmp_path):
+    """paper-hover-hhc: the recirculation keeps 4/rev wandering; every recording is named."""
+    files = []
+    for j, g in enumerate(_hall_points()):
+        path = tmp_path / f"hall_{j:02d}.tdx"
+        hhc = {n: (g[2 * (n - 2)], g[2 * (n - 2) + 1]) for n in range(2, 6)}
+        simulate("paper-hover-hhc", hhc=hhc, revs=REVS, seed=300 + j, path=path)
+        files.append(path)
+    r = CliRunner().invoke(cli, ["identify", *map(str, files), "--mode", "hhc", "--hub",
+                                 "--harmonics", "4", "-o", str(tmp_path / "T.json")])
+    assert r.exit_code == 1, r.output
+    assert "no steady recording" in r.output and "Traceback" not in r.output
+    for f in files:
+        assert f.name in r.output
+    assert "4/rev drifts" in r.output
+    assert not (tmp_path / "T.json").exists()
+
+
+def test_the_hall_set_identifies_once_the_recirculation_is_off(tmp_path):
+    """Cross-check of the refusal's cause: same points, same 50 Hz pickup, no recirculation."""
+    sc = load_scenario("paper-hover-hhc")
+    rec = dataclasses.replace(sc.disturbances.recirculation, force_N=0.0, moment_Nm=0.0)
+    quiet = dataclasses.replace(sc, disturbances=dataclasses.replace(sc.disturbances,
+                                                                     recirculation=rec))
+    assert sc.disturbances.pickup.amplitude                 # the pickup stays on
+    files = []
+    for j, g in enumerate(_hall_points()):
+        path = tmp_path / f"quiet_{j:02d}.tdx"
+        hhc = {n: (g[2 * (n - 2)], g[2 * (n - 2) + 1]) for n in range(2, 6)}
+        simulate(quiet, hhc=hhc, revs=REVS, seed=300 + j, path=path)
+        files.append(path)
+    r = CliRunner().invoke(cli, ["identify", *map(str, files), "--mode", "hhc", "--hub",
+                                 "--harmonics", "4", "-o", str(tmp_path / "T.json")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "T.json").read_text())
+    assert doc["quality"]["excluded"] == []
