@@ -13,6 +13,7 @@ no command ever shows a traceback unless ``HHCCTL_DEBUG=1`` is set.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 import sys
 

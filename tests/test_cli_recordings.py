@@ -124,3 +124,13 @@ def test_console_script_runs_without_traceback(tmp_path):
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and "no such file" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_cli_starts_in_a_bare_interpreter():
+    """`hhcctl --help` must not rely on modules some other import happened to load."""
+    p = subprocess.run([sys.executable, "-I", "-S", "-c",
+                        "import sys; sys.path[:0] = %r; from hhcctl.cli import main; "
+                        "sys.argv = ['hhcctl', 'inspect', '--help']; main()" % sys.path],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "Usage" in p.stdout
