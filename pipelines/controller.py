@@ -241,7 +241,9 @@ class Controller:
     QP's matrices (handed to the backend, which factorises what it can once), the affine
     map from the step's inputs ``w = [F_k; gamma_k; 1]`` to every vector a step needs, and
     the stacked matrix whose one product with ``[z; multipliers]`` gives all residuals the
-    verification checks. A step is then a handful of small matrix-vector products.
+    verification checks. A step is then a handful of small matrix-vector products into
+    buffers the controller owns, so one Controller must not be stepped from several
+    threads at once (results never share those buffers).
 
     Parameters
     ----------
