@@ -13,12 +13,12 @@ never reads half an image. Conventions of each picture: docs/plots.md.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from hhcctl.atomic_files import replacing
 from hhcctl.errors import InputError
 
 __all__ = ["plot_imbalance", "plot_progression", "plot_harmonics", "plot_tmatrix",
@@ -172,19 +172,10 @@ def _save(fig, out) -> tuple[list, tuple]:
     written = []
     for p in paths:
         fmt = p.suffix.lower()[1:]
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=p.suffix, dir=p.parent)
-        os.close(fd)
-        try:
+        with replacing(p) as tmp:
             # No software/date stamps: the same data give the same bytes.
             meta = {"Software": None} if fmt == "png" else {"Date": None, "Creator": None}
             fig.savefig(tmp, format=fmt, dpi=DPI, metadata=meta)
-            os.replace(tmp, p)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
         written.append(str(p))
     w, h = fig.get_size_inches()
     return written, (int(round(w * DPI)), int(round(h * DPI)))

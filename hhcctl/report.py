@@ -17,13 +17,13 @@ from __future__ import annotations
 import base64
 import html
 import math
-import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from hhcctl.atomic_files import write_bytes_atomic
 from hhcctl.errors import InputError
 from hhcctl.harmonic_sets import z_signals
 from hhcctl.workfolder import WorkFolder, read_workfolder
@@ -576,7 +576,7 @@ def write_report(workdir, out_html) -> ReportResult:
         parts.append("<p>Not drawn yet: " + "; ".join(f"{_e(k)} ({_e(v)})" for k, v in missing.items())
                      + "</p>")
     parts += [
-        f'<h2 id="progression">Progression (paper Fig. 7)</h2>',
+        '<h2 id="progression">Progression (paper Fig. 7)</h2>',
         _progression_html(ft),
         '<h2 id="steps">Controller steps: proposal, approval, prediction, result</h2>',
         _steps_html(wf),
@@ -591,16 +591,6 @@ def write_report(workdir, out_html) -> ReportResult:
     parts.append("</body></html>\n")
     text = "\n".join(parts)
     data = text.encode("utf-8")
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_bytes_atomic(out, data)
     return ReportResult(path=str(out), bytes=len(data), plots=[k for k, _ in figs],
                         missing_plots=missing, steps=len(wf.steps_numbers()), tables=ft)

@@ -12,13 +12,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from hhcctl.atomic_files import file_sha256, write_json_atomic  # noqa: F401 - re-exported
 from hhcctl.errors import FormatError
 
 __all__ = ["TMatrix", "FORMAT", "VERSION", "write_json_atomic", "file_sha256",
@@ -48,46 +47,6 @@ def control_labels(mode: str, n_blades: int = 4) -> list[str]:
     raise ValueError(f"unknown mode {mode!r}")
 
 
-def file_sha256(path: str | Path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def write_json_atomic(path: str | Path, doc: dict) -> str:
-    """Write a JSON document atomically; return the hex SHA-256 of the bytes written.
-
-    The text goes to a temporary file in the target's folder, is fsync'ed, then renamed
-    over the target (and the folder fsync'ed where the platform allows).
-    """
-    path = Path(path)
-    data = (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode()
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:
-        dfd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:  # pragma: no cover - platforms without directory fsync
-        pass
-    return hashlib.sha256(data).hexdigest()
 
 
 def _matrix_to_json(a: np.ndarray | None):

@@ -134,3 +134,22 @@ def test_cli_starts_in_a_bare_interpreter():
                        capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "Usage" in p.stdout
+
+
+def test_outputs_keep_the_umask_mode(tmp_path):
+    """Recordings, JSON results and reports are written atomically but not made private."""
+    import os
+    import stat
+
+    from hhcctl.atomic_files import write_bytes_atomic, write_json_atomic
+
+    old = os.umask(0o022)
+    try:
+        write_json_atomic(tmp_path / "a.json", {"x": 1})
+        write_bytes_atomic(tmp_path / "b.html", b"<html></html>")
+        write_tdx(tmp_path / "c.tdx", header_dict(16, channels=("Z1",)), np.zeros((1, 16, 1), np.int16))
+    finally:
+        os.umask(old)
+    for name in ("a.json", "b.html", "c.tdx"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.html", "c.tdx"]
