@@ -6,28 +6,9 @@ import json
 
 import click
 
-from hhcctl.errors import InputError
+from hhcctl.arguments import parse_signals
 
 __all__ = ["excite_cmd", "identify_cmd", "tmatrix_cmd", "format_tmatrix"]
-
-
-def _harmonics(text: str) -> list[int]:
-    try:
-        out = sorted({int(t) for t in text.split(",") if t.strip()})
-    except ValueError:
-        raise InputError(f"--harmonics {text!r}: use whole numbers like 1 or 0,1") from None
-    if not out or min(out) < 0:
-        raise InputError(f"--harmonics {text!r}: orders must be >= 0")
-    return out
-
-
-def _signals(text: str | None):
-    if text is None:
-        return None
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
-        raise InputError("--signals is empty")
-    return names
 
 
 @click.command("excite")
@@ -77,9 +58,10 @@ def identify_cmd(files, mode, signals, hub, harmonics, method, forgetting, p0, r
                  weighted, columns, outlier_threshold, drop_outliers, config, output):
     """Identify the transfer matrix T from FILES (one identification point each)."""
     from hhcctl.pipelines.defaults import load_defaults
+    from hhcctl.pipelines.harmonics import parse_harmonics
     from hhcctl.pipelines.identification import identify
 
-    tm = identify(list(files), mode, _signals(signals), _harmonics(harmonics), hub,
+    tm = identify(list(files), mode, parse_signals(signals), parse_harmonics(harmonics), hub,
                   method=method, forgetting=forgetting, p0=p0, rls_form=rls_form,
                   weighted=weighted or None, columns=columns,
                   outlier_threshold=outlier_threshold, drop_outliers=drop_outliers or None,

@@ -7,36 +7,10 @@ import sys
 
 import click
 
-from hhcctl.errors import HhcctlError, InputError
+from hhcctl.arguments import parse_revs, parse_signals
+from hhcctl.errors import HhcctlError
 
-__all__ = ["inspect_cmd", "analyze_cmd", "convert_cmd", "parse_revs", "parse_signals"]
-
-
-def parse_revs(text: str | None) -> slice | None:
-    """Parse ``A:B`` (0-based positions among intact revolutions, B exclusive)."""
-    if text is None:
-        return None
-    try:
-        a, b = text.split(":", 1)
-        start = int(a) if a.strip() else None
-        stop = int(b) if b.strip() else None
-    except ValueError:
-        raise InputError(f"--revs {text!r}: use A:B, A: or :B with whole numbers") from None
-    if (start is not None and start < 0) or (stop is not None and stop < 0):
-        raise InputError(f"--revs {text!r}: positions must be >= 0")
-    if start is not None and stop is not None and stop <= start:
-        raise InputError(f"--revs {text!r}: the end must be after the start")
-    return slice(start, stop)
-
-
-def parse_signals(text: str | None) -> list[str] | None:
-    """Parse a comma-separated signal list (``Z1,Z2`` or ``Fz,Mx``)."""
-    if text is None:
-        return None
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
-        raise InputError("--signals is empty")
-    return names
+__all__ = ["inspect_cmd", "analyze_cmd", "convert_cmd"]
 
 
 def _inspect_doc(rec) -> dict:

@@ -88,7 +88,7 @@ def _load_points(files, mode, signals, harmonics, hub, rows):
 
     points = []
     for f in files:
-        res = analyze(f, harmonics=tuple(harmonics), signals=list(signals), hub=hub)
+        res = analyze(f, harmonics=tuple(harmonics), signals=list(signals))  # hub loads among the signals resolve by name
         n_b = None
         gamma = gamma_from_controls(res.controls, mode, str(f), n_b)
         reason = "" if res.steady else "not steady: " + "; ".join(res.unsteady())

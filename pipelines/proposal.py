@@ -187,8 +187,9 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
     from hhcctl.pipelines.tmatrix import TMatrix, file_sha256
 
     tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
-    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals),
-                  hub=tm.hub)
+    # Exactly T's signals (hub loads among them resolve by name): the steady verdict must
+    # not hinge on a load the controller does not use.
+    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals))
     if not res.steady and not allow_unsteady:
         raise RefusedError("current recording is not steady: " + "; ".join(res.unsteady()),
                            str(recording))
