@@ -56,6 +56,10 @@ DEFAULTS: dict[str, object] = {
 }
 
 
+#: Settings that also take one value per row or per control (a diagonal weight matrix).
+_PER_ROW = {"controller.w_F", "controller.w_gamma", "controller.w_dgamma"}
+
+
 def load_defaults(path: str | Path | None = None) -> dict[str, object]:
     """Return the defaults, overridden by a TOML file if given.
 
@@ -96,6 +100,13 @@ def load_defaults(path: str | Path | None = None) -> dict[str, object]:
             if name not in values:
                 raise InputError(f"unknown setting {name!r}", path)
             old = DEFAULTS[name]
+            if name in _PER_ROW and isinstance(value, list):
+                # A weight per row (W_F) or per control (W_gamma, W_dgamma): a diagonal.
+                if not value or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                        and math.isfinite(v) and v >= 0 for v in value):
+                    raise InputError(f"{name} must be a number or a list of numbers >= 0", path)
+                values[name] = [float(v) for v in value]
+                continue
             if old is not None and not isinstance(value, type(old)) and not (
                     isinstance(old, float) and isinstance(value, int)
                     and not isinstance(value, bool)):

@@ -180,3 +180,20 @@ def test_circle_needs_a_cone_solver():
     with pytest.raises(InputError, match="clarabel"):
         Controller(ControlSpec("hhc", control_labels("hhc"), HHC_ROWS, T, 0.2,
                                constraint="circle"), "daqp")
+
+
+def test_toml_weights_per_row(tmp_path):
+    """W_F can weight each load row: the HHC hover rows need Fz weighted up (docs/controller.md)."""
+    from hhcctl.errors import InputError
+    from hhcctl.pipelines.defaults import load_defaults
+
+    p = tmp_path / "w.toml"
+    p.write_text("[controller]\nw_F = [1.0, 1.0, 4.0, 4.0]\nw_gamma = 1e-4\n")
+    d = load_defaults(p)
+    assert d["controller.w_F"] == [1.0, 1.0, 4.0, 4.0] and d["controller.w_gamma"] == 1e-4
+    p.write_text("[controller]\nw_F = [1.0, -2.0]\n")
+    with pytest.raises(InputError, match="list of numbers"):
+        load_defaults(p)
+    p.write_text("[controller]\nsolver = [1.0]\n")
+    with pytest.raises(InputError):
+        load_defaults(p)
