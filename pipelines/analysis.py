@@ -122,6 +122,11 @@ class AnalysisResult:
         Measured mean rotor frequency.
     damage : dict
         The recording's damage report.
+    first_t_pulse_ns : int
+        Pulse time of the first used revolution, ns after start_utc.
+    channels : list of dict
+        The header entries (name, unit, kind, azimuth_deg, ...) of the channels analysed,
+        so that a consumer can lay transducers out without the recording.
     """
 
     file: str
@@ -148,6 +153,7 @@ class AnalysisResult:
     rotor_hz: float = float("nan")
     damage: dict = field(default_factory=dict)
     first_t_pulse_ns: int = 0
+    channels: list = field(default_factory=list)
 
     # -- access ---------------------------------------------------------------------
     def _index(self, signal: str, n: int) -> tuple[int, int]:
@@ -257,6 +263,7 @@ class AnalysisResult:
                 for t in self.interference
             ],
             "damage": self.damage,
+            "channels": self.channels,
         }
 
 
@@ -517,6 +524,8 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
                 "truncated": d.truncated, "gaps": d.gaps,
                 "flagged_revolutions": len(d.flagged_revolutions)},
         first_t_pulse_ns=int(rec.t_pulse_ns[used[0]]),
+        channels=[{"name": c.name, "unit": c.unit, "kind": c.kind, **c.meta}
+                  for c in rec.channels if c.name in read],
     )
 
 
