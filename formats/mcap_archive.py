@@ -57,15 +57,16 @@ from hhcctl.formats.protobuf_wire import (
     field_string,
     field_varint,
     file_descriptor_set,
-    iter_fields,
+    iter_field_offsets,
     unzigzag32,
     zigzag32,
 )
-from hhcctl.formats.recording import ArraySource, DamageReport, Recording, open_recording
+from hhcctl.formats.recording import DamageReport, Recording, SampleSource, open_recording
 
 __all__ = [
     "write_mcap",
     "read_mcap",
+    "McapChunks",
     "McapWriteResult",
     "TOPIC_REVOLUTION",
     "TOPIC_HARMONICS",
@@ -555,15 +556,251 @@ def _count_chunks(path: Path) -> int:
 # ------------------------------------------------------------------------------------
 # reading
 # ------------------------------------------------------------------------------------
+#: Bytes of the mapped archive a walk passes before it drops their pages from the
+#: resident set (and folds them into the running data-section CRC).
+_RELEASE_BYTES = 32 << 20
+#: Offset of a message's data from the start of its record inside a chunk: record head,
+#: then channel_id (2), sequence (4), log_time (8), publish_time (8).
+_MESSAGE_DATA = _REC_HEAD.size + 22
+
+
+def _drop_pages(mm, start: int, stop: int) -> None:
+    """Drop the whole pages of ``mm[start:stop]`` from this process's resident set.
+
+    The file stays in the page cache; the mapping only stops counting it, so a walk over
+    an archive of any size keeps a resident set of one window.
+    """
+    if not hasattr(mm, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    page = mmap.PAGESIZE
+    a = -(-start // page) * page
+    b = (stop // page) * page
+    if b > a:
+        try:
+            mm.madvise(mmap.MADV_DONTNEED, a, b - a)
+        except (OSError, ValueError):  # pragma: no cover - platform dependent
+            pass
+
+
+def _crc_range(mm, start: int, stop: int, crc: int = 0) -> int:
+    """CRC-32 of ``mm[start:stop]`` (continuing ``crc``), window by window, pages dropped."""
+    mv = memoryview(mm)
+    try:
+        for a in range(start, stop, _RELEASE_BYTES):
+            b = min(stop, a + _RELEASE_BYTES)
+            crc = zlib.crc32(mv[a:b], crc)
+            _drop_pages(mm, a, b)
+    finally:
+        mv.release()
+    return crc
+
+
+class _Pager:
+    """Running CRC-32 of the mapped archive from byte 0 up to where the walk has got.
+
+    The data-section CRC covers every byte before DataEnd; folding bytes in as the walk
+    passes them (and dropping their pages) checks it without a second pass and without
+    the whole file in the resident set.
+    """
+
+    def __init__(self, mm):
+        self.mm = mm
+        self.done = 0
+        self.crc = 0
+
+    def advance(self, to: int, force: bool = False) -> None:
+        if to > self.done and (force or to - self.done >= _RELEASE_BYTES):
+            self.crc = _crc_range(self.mm, self.done, to, self.crc)
+            self.done = to
+
+    def crc_before(self, pos: int) -> int:
+        """CRC-32 of ``mm[:pos]``; ``pos`` is never behind the bytes already folded in."""
+        self.advance(pos, force=True)
+        return self.crc
+
+
+@dataclass(frozen=True)
+class _Context:
+    """What decoding revolution messages needs from the metadata (the final word on it
+    once the walk is over; a provisional one while the walk goes)."""
+
+    header: dict
+    layout: dict
+    source_damage: dict
+    bad_optional: int
+    samples_per_rev: int
+    channels: list
+    rev_id: object
+
+    @property
+    def key(self) -> tuple:
+        """Equal keys decode the same messages to the same counts."""
+        return (self.rev_id, self.samples_per_rev,
+                tuple((c.name, c.scale, c.offset) for c in self.channels))
+
+
+def _context(metadata: dict, channels: list, path: str) -> _Context:
+    """The decoding context from the metadata and the Channel records found so far.
+
+    Raises
+    ------
+    FormatError
+        ``tedas_header`` fails its CRC, is not JSON or is not a valid header.
+    """
+    from hhcctl.formats.tedas import parse_channels, validate_header
+
+    header = _unsigned(META_HEADER, metadata[META_HEADER], path)
+    validate_header(header, path)
+    # Layout and source damage only refine the reading: if damaged, count it and go on.
+    bad_optional = 0
+    optional = {}
+    for name in (META_ARCHIVE, META_DAMAGE):
+        if name in metadata:
+            try:
+                value = _unsigned(name, metadata[name], path)
+            except FormatError:
+                value, bad_optional = None, bad_optional + 1
+            optional[name] = value if isinstance(value, dict) else {}
+    layout = optional.get(META_ARCHIVE, {})
+    S = int(header["samples_per_rev"])
+    chans = parse_channels(header)
+    rev_id = layout.get("revolution_channel_id")
+    if rev_id is None:
+        ids = [c.id for c in channels if c.topic == TOPIC_REVOLUTION]
+        rev_id = ids[0] if ids else 1
+    return _Context(header=header, layout=layout, source_damage=optional.get(META_DAMAGE, {}),
+                    bad_optional=bad_optional, samples_per_rev=S, channels=chans,
+                    rev_id=rev_id)
+
+
+@dataclass
+class _Decoded:
+    """The revolution messages of one chunk, decoded.
+
+    ``error`` is the first fault, ``(kind, first, last, text)`` with message positions
+    inside the chunk; the reader raises it (with positions in the archive) only after
+    the header has been accepted, so a missing header is reported first as before.
+    """
+
+    heads: np.ndarray       # (n, 4) u8: rev_index, t_pulse_ns, period_ns, status
+    overrange: np.ndarray   # (n, C) bool
+    values_at: np.ndarray   # (n, C) i8: offset of each channel's packed floats in the chunk
+    stored: list            # (message, channel, offset, length) of stored packed counts
+    error: tuple | None = None
+
+
+def _decode_chunk(data, offsets, lengths, log_times, S: int, channels) -> _Decoded:
+    """Decode the ``hhcctl.Revolution`` messages at ``data[offsets[i]:offsets[i] + lengths[i]]``.
+
+    The Python loop is over messages and their C channel fields; the samples are decoded
+    by numpy (float32 values to counts, :func:`_counts_from_values`).
+    """
+    names = [c.name for c in channels]
+    scale = np.array([c.scale for c in channels], dtype=float)
+    offset = np.array([c.offset for c in channels], dtype=float)
+    n, C = len(offsets), len(names)
+    heads = np.zeros((n, 4), dtype=np.uint64)
+    values_at = np.zeros((n, C), dtype=np.int64)
+    stored = {}
+    mv = memoryview(data)
+    bad = _Decoded(heads[:0], np.zeros((0, C), bool), values_at[:0], [])
+    for i, (a, length) in enumerate(zip(offsets.tolist(), lengths.tolist())):
+        try:
+            got = []
+            for num, wt, val, at in iter_field_offsets(mv, a, a + length):
+                if num in (_F_REV_INDEX, _F_T_PULSE, _F_PERIOD, _F_STATUS) and wt == 0:
+                    heads[i, num - 1] = val
+                elif num == _F_SPR and wt == 0 and val != S:
+                    raise WireError(f"samples_per_rev {val}, header says {S}")
+                elif num == _F_CHANNELS and wt == 2:
+                    name, v_at, v_len = None, -1, 0
+                    for n2, w2, v2, at2 in iter_field_offsets(mv, at, at + val):
+                        if n2 == _F_CH_NAME and w2 == 2:
+                            name = bytes(mv[at2:at2 + v2]).decode("utf-8")
+                        elif n2 == _F_CH_VALUES and w2 == 2:
+                            v_at, v_len = at2, v2
+                        elif n2 == _F_CH_COUNTS and w2 == 2:
+                            stored[(i, len(got))] = (at2, v2)
+                    if v_at < 0 or v_len != 4 * S:
+                        raise WireError(f"channel {name!r} holds "
+                                        f"{0 if v_at < 0 else v_len // 4} values, "
+                                        f"expected {S}")
+                    if len(got) < C:
+                        values_at[i, len(got)] = v_at
+                    got.append(name)
+            if got != names:
+                raise WireError(f"channels {got} differ from the header's {names}")
+        except (WireError, UnicodeDecodeError, OverflowError) as exc:
+            bad.error = ("message", i, int(log_times[i]), str(exc))
+            return bad
+    stored_list = [(i, c, at, ln) for (i, c), (at, ln) in sorted(stored.items()) if c < C]
+    counts = _recover_counts(mv, values_at, stored_list, S, scale, offset)
+    if isinstance(counts, tuple):
+        i, c, text = counts
+        bad.error = ("counts", i, names[c], text)
+        return bad
+    if n and (not np.isfinite(counts).all() or counts.min() < -32768 or counts.max() > 32767):
+        bad.error = ("range", 0, n - 1, "")
+        return bad
+    overrange = ((counts == -32768) | (counts == 32767)).any(axis=2)
+    return _Decoded(heads, overrange, values_at, stored_list)
+
+
+def _recover_counts(mv, values_at, stored, S: int, scale, offset):
+    """Counts ``(n, C, S)`` as float64 from the packed floats at ``values_at`` and the
+    stored packed counts; ``(message, channel, text)`` for stored counts that do not decode.
+    """
+    n, C = values_at.shape
+    raw = b"".join([mv[a:a + 4 * S] for a in values_at.ravel().tolist()])
+    counts = _counts_from_values(np.frombuffer(raw, dtype="<f4").reshape(n, C, S), scale, offset)
+    for i, c, at, length in stored:
+        try:
+            got = unzigzag32(decode_varints(mv[at:at + length]))
+        except WireError as exc:
+            return i, c, str(exc)
+        if got.size != S:
+            return i, c, f"counts hold {got.size} values, expected {S}"
+        counts[i, c] = got
+    return counts
+
+
+class _ChunkScan:
+    """An intact chunk: where it is, what its data's CRC-32 is, where its messages are."""
+
+    __slots__ = ("offset", "length", "crc", "channel_id", "msg_offset", "msg_length",
+                 "log_time", "rev", "key", "decoded")
+
+    def __init__(self, offset, length, crc, channel_id, msg_offset, msg_length, log_time):
+        self.offset, self.length, self.crc = offset, length, crc
+        self.channel_id, self.msg_offset = channel_id, msg_offset
+        self.msg_length, self.log_time = msg_length, log_time
+        self.rev = np.zeros(0, np.int64)
+        self.key = None
+        self.decoded = None
+
+    def decode(self, data, ctx: _Context | None) -> None:
+        """Decode this chunk's revolution messages under ``ctx`` (None: not yet possible)."""
+        self.key = None if ctx is None else ctx.key
+        if ctx is None:
+            self.decoded = None
+            return
+        rid = ctx.rev_id
+        self.rev = np.flatnonzero(np.fromiter((c == rid for c in self.channel_id.tolist()),
+                                              dtype=bool, count=len(self.channel_id)))
+        self.decoded = _decode_chunk(data, self.msg_offset[self.rev], self.msg_length[self.rev],
+                                     self.log_time[self.rev], ctx.samples_per_rev, ctx.channels)
+
+
 class _Walk:
     """What a record-by-record walk over an archive found."""
 
     def __init__(self):
         self.metadata: dict[str, dict] = {}
         self.bad_metadata = 0
-        self.messages: list = []          # mcap Message records from intact chunks
+        self.chunks: list[_ChunkScan] = []  # the intact chunks, in file order
+        self.n_messages = 0               # messages in them
         self.channels: list = []          # mcap Channel records from intact chunks
-        self.damage_sites: list[int] = []  # len(messages) when a damaged region was met
+        self.damage_sites: list[int] = []  # n_messages when a damaged region was met
         self.damaged_records = 0
         self.lost_regions = 0
         self.lost_bytes = 0
@@ -573,6 +810,8 @@ class _Walk:
         self.data_crc_ok: bool | None = None
         self.summary_crc_ok: bool | None = None
         self._damage_end = -1
+        self._ctx_seen = None
+        self._ctx = None
 
     def damage(self, start: int, stop: int) -> None:
         """Count the bytes start..stop as lost; a region that continues the last one
@@ -580,9 +819,22 @@ class _Walk:
         if start != self._damage_end:
             self.damaged_records += 1
             self.lost_regions += 1
-            self.damage_sites.append(len(self.messages))
+            self.damage_sites.append(self.n_messages)
         self.lost_bytes += stop - start
         self._damage_end = stop
+
+    def context(self, path: str) -> _Context | None:
+        """The decoding context from what the walk has met so far, None if there is none
+        yet. Metadata only grow (first record of a name wins) and so do the channels, so
+        the context changes only when their counts do."""
+        seen = (len(self.metadata), len(self.channels))
+        if seen != self._ctx_seen:
+            self._ctx_seen = seen
+            try:
+                self._ctx = _context(self.metadata, self.channels, path)
+            except Exception:  # noqa: BLE001 - the final context raises it, in order
+                self._ctx = None
+        return self._ctx
 
 
 def _parse(cls, body):
@@ -595,25 +847,83 @@ class _MissingCodec(Exception):
     """A chunk's compression library is not installed."""
 
 
-def _chunk_records(mm, pos: int, length: int):
-    """The records of the chunk at ``pos`` if it parses and passes its CRC, else None."""
+def _chunk_data(body: bytes, validate_crc: bool):
+    """The Chunk record parsed from ``body`` and its decompressed data.
+
+    Raises whatever corrupt bytes raise (struct, zstd, lz4, CRC errors); ValueError for
+    inconsistent lengths or an unknown compression; ``_MissingCodec`` if the chunk's
+    compression library is not installed.
+    """
     from mcap.exceptions import UnsupportedCompressionError
     from mcap.records import Chunk
-    from mcap.stream_reader import breakup_chunk
+    from mcap.stream_reader import get_chunk_data_stream
 
-    body = mm[pos + _REC_HEAD.size:pos + _REC_HEAD.size + length]
+    chunk = _parse(Chunk, body)
+    if 8 + 8 + 8 + 4 + 4 + len(chunk.compression) + 8 + len(chunk.data) != len(body):
+        raise ValueError("chunk lengths disagree")
+    if chunk.compression not in ("", "zstd", "lz4"):
+        raise ValueError(f"unknown compression {chunk.compression!r}")
     try:
-        chunk = _parse(Chunk, body)
-        if 8 + 8 + 8 + 4 + 4 + len(chunk.compression) + 8 + len(chunk.data) != length:
-            return None
-        if chunk.compression not in ("", "zstd", "lz4"):
-            return None
-        return breakup_chunk(chunk, validate_crc=True)
+        # The mcap library's decompression and (validate_crc) CRC check, as breakup_chunk.
+        stream, n = get_chunk_data_stream(chunk, validate_crc=validate_crc)
     except UnsupportedCompressionError as exc:
         # Not damage: this installation cannot decompress the archive at all.
         raise _MissingCodec(str(exc)) from None
+    return chunk, stream.read(n)
+
+
+def _chunk_contents(data: bytes):
+    """Channel records and message locations of a decompressed chunk.
+
+    Walks the records exactly as ``mcap.stream_reader.breakup_chunk`` does (so the same
+    chunks are accepted), noting where each message's data starts.
+
+    Returns
+    -------
+    channels : list of mcap Channel
+    channel_id, offset, length : ndarray of int64
+        Per message: channel id, offset of its data in ``data``, bytes of data.
+    log_time : ndarray of uint64
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Message, Schema
+
+    stream = ReadDataStream(BytesIO(data))
+    channels, ids, offs, lens, times = [], [], [], [], []
+    while stream.count < len(data):
+        start = stream.count
+        opcode = stream.read1()
+        length = stream.read8()
+        if opcode == _OP_CHANNEL:
+            channels.append(Channel.read(stream))
+        elif opcode == _OP_MESSAGE:
+            m = Message.read(stream, length)
+            ids.append(m.channel_id)
+            offs.append(start + _MESSAGE_DATA)
+            lens.append(len(m.data))
+            times.append(m.log_time)
+        elif opcode == _OP_SCHEMA:
+            Schema.read(stream)
+        else:
+            stream.read(length)
+    return (channels, np.array(ids, np.int64), np.array(offs, np.int64),
+            np.array(lens, np.int64), np.array(times, np.uint64))
+
+
+def _read_chunk(mm, pos: int, length: int):
+    """``(data, crc, contents)`` of the chunk record at ``pos`` if it parses and passes its
+    CRC (``crc``: the CRC-32 of the decompressed data), else None."""
+    body = mm[pos + _REC_HEAD.size:pos + _REC_HEAD.size + length]
+    try:
+        chunk, data = _chunk_data(body, validate_crc=True)
+        contents = _chunk_contents(data)
+    except _MissingCodec:
+        raise
     except Exception:  # noqa: BLE001 - corrupt bytes raise anything: zstd, lz4, struct, CRC
         return None
+    # A chunk written without a CRC still gets one, so a later read can tell it is the same.
+    crc = chunk.uncompressed_crc or zlib.crc32(data)
+    return data, crc, contents
 
 
 def _resync(mm, size: int, start: int):
@@ -641,18 +951,22 @@ def _resync(mm, size: int, start: int):
         elif op == _OP_CHUNK and p + _REC_HEAD.size <= size:
             _, length = _REC_HEAD.unpack_from(mm, p)
             if (40 <= length <= size - p - _REC_HEAD.size
-                    and _chunk_records(mm, p, length) is not None):
+                    and _read_chunk(mm, p, length) is not None):
                 return p
         pos = p + 1
     return None
 
 
 def _walk(mm, size: int, path: str) -> _Walk:
-    from mcap.records import Channel, DataEnd, Footer, Message, Metadata
+    """One pass over the archive: metadata, every chunk CRC-checked and its revolution
+    messages decoded to their per-revolution fields (the samples are not kept)."""
+    from mcap.records import DataEnd, Footer, Metadata
 
     wk = _Walk()
+    pager = _Pager(mm)
     pos = len(MAGIC)
     while True:
+        pager.advance(pos)
         if pos == size:
             wk.truncated = not wk.footer
             break
@@ -674,35 +988,38 @@ def _walk(mm, size: int, path: str) -> _Walk:
                 break
             pos = resume
             continue
-        body = mm[pos + _REC_HEAD.size:end]
         if op == _OP_CHUNK:
-            records = _chunk_records(mm, pos, length)
-            if records is None:
+            found = _read_chunk(mm, pos, length)
+            if found is None:
                 wk.damage(pos, end)
             else:
-                wk.messages.extend(r for r in records if isinstance(r, Message))
-                wk.channels.extend(r for r in records if isinstance(r, Channel))
+                data, crc, (channels, ids, offs, lens, times) = found
+                wk.channels.extend(channels)
+                scan = _ChunkScan(pos, length, crc, ids, offs, lens, times)
+                scan.decode(data, wk.context(path))
+                wk.chunks.append(scan)
+                wk.n_messages += len(ids)
         elif op == _OP_METADATA:
             try:
-                md = _parse(Metadata, body)
+                md = _parse(Metadata, mm[pos + _REC_HEAD.size:end])
                 wk.metadata.setdefault(md.name, md.metadata)
             except Exception:  # noqa: BLE001 - a damaged metadata record
                 wk.bad_metadata += 1
         elif op == _OP_DATA_END:
             try:
-                stored = _parse(DataEnd, body).data_section_crc
+                stored = _parse(DataEnd, mm[pos + _REC_HEAD.size:end]).data_section_crc
             except Exception:  # noqa: BLE001
                 stored = None
             if stored:
-                wk.data_crc_ok = zlib.crc32(memoryview(mm)[:pos]) == stored
+                wk.data_crc_ok = pager.crc_before(pos) == stored
         elif op == _OP_FOOTER:
             try:
-                footer = _parse(Footer, body)
+                footer = _parse(Footer, mm[pos + _REC_HEAD.size:end])
             except Exception:  # noqa: BLE001
                 footer = None
             if footer is not None and footer.summary_crc:
                 a = footer.summary_start or pos
-                wk.summary_crc_ok = zlib.crc32(memoryview(mm)[a:pos + 25]) == footer.summary_crc
+                wk.summary_crc_ok = _crc_range(mm, a, pos + 25) == footer.summary_crc
             wk.footer = True
             tail = size - end
             if tail < len(MAGIC) or mm[end:end + len(MAGIC)] != MAGIC:
@@ -712,69 +1029,136 @@ def _walk(mm, size: int, path: str) -> _Walk:
     return wk
 
 
-def _decode_revolutions(msgs, S: int, channels, path: str):
-    """Per-revolution arrays and (R, S, C) int16 counts from ``hhcctl.Revolution`` messages."""
-    names = [c.name for c in channels]
-    scale = np.array([c.scale for c in channels], dtype=float)
-    offset = np.array([c.offset for c in channels], dtype=float)
-    R, C = len(msgs), len(names)
-    heads = np.zeros((R, 4), dtype=np.uint64)
-    counts = np.empty((R, S, C), dtype=np.int16)
-    batch = max(1, (4 << 20) // (S * C))  # revolutions per vectorised step (bounds memory)
-    for b0 in range(0, R, batch):
-        rows = msgs[b0:b0 + batch]
-        values, stored = [], {}
-        for r, m in enumerate(rows, start=b0):
-            try:
-                got = []
-                for num, wt, val in iter_fields(m.data):
-                    if num in (_F_REV_INDEX, _F_T_PULSE, _F_PERIOD, _F_STATUS) and wt == 0:
-                        heads[r, num - 1] = val
-                    elif num == _F_SPR and wt == 0 and val != S:
-                        raise WireError(f"samples_per_rev {val}, header says {S}")
-                    elif num == _F_CHANNELS and wt == 2:
-                        name, vals = None, None
-                        for n2, w2, v2 in iter_fields(val):
-                            if n2 == _F_CH_NAME and w2 == 2:
-                                name = bytes(v2).decode("utf-8")
-                            elif n2 == _F_CH_VALUES and w2 == 2:
-                                vals = v2
-                            elif n2 == _F_CH_COUNTS and w2 == 2:
-                                stored[(r - b0) * C + len(got)] = v2
-                        if vals is None or len(vals) != 4 * S:
-                            raise WireError(f"channel {name!r} holds "
-                                            f"{0 if vals is None else len(vals) // 4} values, "
-                                            f"expected {S}")
-                        got.append(name)
-                        values.append(vals)
-                if got != names:
-                    raise WireError(f"channels {got} differ from the header's {names}")
-            except (WireError, UnicodeDecodeError) as exc:
-                raise FormatError(f"revolution message {r} (log_time {m.log_time}) does not "
-                                  f"decode: {exc}", path, fault="message") from None
-        n = len(rows)
-        v32 = np.frombuffer(b"".join(values), dtype="<f4").reshape(n, C, S)
-        rec = _counts_from_values(v32, scale, offset).reshape(n * C, S)
-        for k, payload in stored.items():
-            try:
-                c = unzigzag32(decode_varints(payload))
-            except WireError as exc:
-                raise FormatError(f"revolution message {b0 + k // C}, channel "
-                                  f"{names[k % C]}: {exc}", path, fault="message") from None
-            if c.size != S:
-                raise FormatError(f"revolution message {b0 + k // C}, channel {names[k % C]}: "
-                                  f"counts hold {c.size} values, expected {S}", path,
-                                  fault="message")
-            rec[k] = c
-        if not np.isfinite(rec).all() or rec.min() < -32768 or rec.max() > 32767:
-            raise FormatError(f"revolution messages {b0}..{b0 + n - 1}: samples outside the "
-                              "int16 count range", path, fault="message")
-        counts[b0:b0 + n] = rec.reshape(n, C, S).transpose(0, 2, 1)
-    return heads, counts
+def _redecode(mm, wk: _Walk, ctx: _Context) -> None:
+    """Decode again the chunks the walk decoded under a provisional context (metadata
+    or Channel records that came after them): rare, never for archives hhcctl writes."""
+    for scan in wk.chunks:
+        if scan.key != ctx.key:
+            data = _read_chunk(mm, scan.offset, scan.length)[0]
+            scan.decode(data, ctx)
+
+
+class McapChunks(SampleSource):
+    """Samples of an MCAP archive, decompressed chunk by chunk on demand.
+
+    Holds only the path, each intact chunk's offset, length and data CRC-32, and per
+    revolution its chunk and the offsets of its channels' packed float32 values (and of
+    any stored packed counts) in the decompressed chunk, so it pickles and its memory
+    does not grow with the samples. Each read opens the file, decompresses only the
+    chunks the requested revolutions live in, checks each against the CRC-32 it had when
+    the archive was opened and decodes the counts exactly as :func:`read_mcap` did.
+
+    Parameters
+    ----------
+    path : str
+        The archive.
+    chunk_offset, chunk_length : ndarray of int64
+        Byte offset and record length of each intact chunk.
+    chunk_crc : ndarray of uint32
+        CRC-32 of each chunk's decompressed data.
+    rev_chunk : ndarray of int64, shape (R,)
+        Chunk of each revolution.
+    values_at : ndarray of int64, shape (R, C)
+        Offset of each revolution's and channel's packed float32 values in its chunk.
+    stored : ndarray of int64, shape (K, 4)
+        Rows ``(revolution, channel, offset, length)`` of stored packed sint32 counts,
+        sorted by revolution.
+    samples_per_rev : int
+    scale, offset : ndarray of float, shape (C,)
+        The header's calibration of each channel (counts from values).
+    """
+
+    def __init__(self, path: str, chunk_offset, chunk_length, chunk_crc, rev_chunk,
+                 values_at, stored, samples_per_rev: int, scale, offset):
+        self.path = path
+        self.chunk_offset = np.asarray(chunk_offset, dtype=np.int64)
+        self.chunk_length = np.asarray(chunk_length, dtype=np.int64)
+        self.chunk_crc = np.asarray(chunk_crc, dtype=np.uint32)
+        self.rev_chunk = np.asarray(rev_chunk, dtype=np.int64)
+        self.values_at = np.asarray(values_at, dtype=np.int64)
+        self.stored = np.asarray(stored, dtype=np.int64).reshape(-1, 4)
+        self.samples_per_rev = int(samples_per_rev)
+        self.scale = np.asarray(scale, dtype=float)
+        self.offset = np.asarray(offset, dtype=float)
+
+    @property
+    def n_revolutions(self) -> int:
+        return int(self.rev_chunk.shape[0])
+
+    def _changed(self, why: str) -> FormatError:
+        return FormatError(f"the archive changed since it was opened: {why}", self.path,
+                           fault="changed")
+
+    def _chunk(self, f, k: int) -> bytes:
+        """Decompressed data of chunk k, refused unless it is what the scan found."""
+        off, length = int(self.chunk_offset[k]), int(self.chunk_length[k])
+        f.seek(off)
+        head = f.read(_REC_HEAD.size)
+        if len(head) < _REC_HEAD.size or _REC_HEAD.unpack(head) != (_OP_CHUNK, length):
+            raise self._changed(f"no chunk of {length} bytes at byte {off} any more")
+        body = f.read(length)
+        if len(body) != length:
+            raise self._changed(f"the chunk at byte {off} is cut short")
+        try:
+            _, data = _chunk_data(body, validate_crc=False)
+        except _MissingCodec as exc:
+            raise InputError(f"cannot read the archive's chunks: {exc} (pip install "
+                             "lz4 / zstandard)", self.path) from None
+        except Exception:  # noqa: BLE001 - corrupt bytes raise anything
+            raise self._changed(f"the chunk at byte {off} does not decompress") from None
+        if zlib.crc32(data) != int(self.chunk_crc[k]):
+            raise self._changed(f"the chunk at byte {off} fails the CRC-32 it had "
+                                f"({int(self.chunk_crc[k]):08x})")
+        return data
+
+    def read(self, positions: np.ndarray) -> np.ndarray:
+        """Counts ``(len(positions), S, C)`` int16 of the revolutions at ``positions``.
+
+        Raises
+        ------
+        FormatError
+            The archive is gone or a chunk the positions need is no longer the one the
+            archive held when it was opened.
+        """
+        R, C = self.values_at.shape
+        S = self.samples_per_rev
+        positions = np.arange(R)[np.asarray(positions, dtype=np.int64)]
+        out = np.empty((len(positions), S, C), dtype=np.int16)
+        if len(positions) == 0:
+            return out
+        chunk_of = self.rev_chunk[positions]
+        order = np.argsort(chunk_of, kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(chunk_of[order])) + 1)
+        first = np.searchsorted(self.stored[:, 0], positions, side="left")
+        last = np.searchsorted(self.stored[:, 0], positions, side="right")
+        try:
+            f = open(self.path, "rb")
+        except FileNotFoundError:
+            raise self._changed("it no longer exists") from None
+        except OSError as exc:
+            raise InputError(f"cannot read ({exc.strerror})", self.path) from None
+        with f:
+            for g in groups:
+                data = memoryview(self._chunk(f, int(chunk_of[g[0]])))
+                stored = [(row, int(self.stored[e, 1]), int(self.stored[e, 2]),
+                           int(self.stored[e, 3]))
+                          for row, i in enumerate(g.tolist())
+                          for e in range(first[i], last[i])]
+                counts = _recover_counts(data, self.values_at[positions[g]], stored, S,
+                                         self.scale, self.offset)
+                if isinstance(counts, tuple):  # decoded when opened: the file changed
+                    raise self._changed("stored counts no longer decode")
+                out[g] = counts.transpose(0, 2, 1)
+        return out
 
 
 def read_mcap(path) -> Recording:
     """Read an hhcctl MCAP archive with every CRC checked, salvaging what is intact.
+
+    One pass over the archive checks every chunk's CRC and decodes the revolution
+    messages' per-revolution fields and over-range flags; the samples stay in the file
+    (:class:`McapChunks` decompresses the chunks a read needs), so memory is bounded
+    whatever the archive's size.
 
     Parameters
     ----------
@@ -785,7 +1169,7 @@ def read_mcap(path) -> Recording:
     -------
     Recording
         Header from the ``tedas_header`` metadata, the revolutions of every chunk that
-        passed its CRC (counts in memory, :class:`ArraySource`), over-range computed from
+        passed its CRC (samples on demand, :class:`McapChunks`), over-range computed from
         the counts, and a :class:`DamageReport` that adds what the archive lost (damaged
         records, bytes, revolutions, truncation) to the source recording's own report.
 
@@ -797,8 +1181,6 @@ def read_mcap(path) -> Recording:
         Not an MCAP file, no (or a damaged) ``tedas_header`` metadata, or messages that do
         not follow the archive's schema.
     """
-    from hhcctl.formats.tedas import parse_channels, validate_header
-
     path = str(path)
     try:
         size = os.path.getsize(path)
@@ -821,6 +1203,13 @@ def read_mcap(path) -> Recording:
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
             try:
                 wk = _walk(mm, size, path)
+                if META_HEADER in wk.metadata:
+                    try:
+                        ctx = _context(wk.metadata, wk.channels, path)
+                    except Exception:  # noqa: BLE001 - raised again below, in order
+                        ctx = None
+                    if ctx is not None:
+                        _redecode(mm, wk, ctx)
             except _MissingCodec as exc:
                 raise InputError(f"cannot read the archive's chunks: {exc} (pip install "
                                  "lz4 / zstandard)", path) from None
@@ -828,60 +1217,65 @@ def read_mcap(path) -> Recording:
     if META_HEADER not in wk.metadata:
         if wk.bad_metadata:
             why = f"{wk.bad_metadata} metadata record(s) are damaged"
-        elif wk.truncated and not wk.metadata and not wk.messages:
+        elif wk.truncated and not wk.metadata and not wk.n_messages:
             why = f"the archive ends at byte {size} before it"
         else:
             why = "not an hhcctl recording archive"
         raise FormatError(f"no {META_HEADER!r} metadata ({why})", path, fault="no_header")
-    header = _unsigned(META_HEADER, wk.metadata[META_HEADER], path)
-    validate_header(header, path)
-    # Layout and source damage only refine the reading: if damaged, count it and go on.
-    bad_optional = 0
-    optional = {}
-    for name in (META_ARCHIVE, META_DAMAGE):
-        if name in wk.metadata:
-            try:
-                value = _unsigned(name, wk.metadata[name], path)
-            except FormatError:
-                value, bad_optional = None, bad_optional + 1
-            optional[name] = value if isinstance(value, dict) else {}
-    layout = optional.get(META_ARCHIVE, {})
-    source_damage = optional.get(META_DAMAGE, {})
+    ctx = _context(wk.metadata, wk.channels, path)
+    channels = ctx.channels
+    S, C = ctx.samples_per_rev, len(channels)
 
-    S = int(header["samples_per_rev"])
-    channels = parse_channels(header)
-    names = [c.name for c in channels]
-    rev_id = layout.get("revolution_channel_id")
-    if rev_id is None:
-        ids = [c.id for c in wk.channels if c.topic == TOPIC_REVOLUTION]
-        rev_id = ids[0] if ids else 1
-    is_rev = np.fromiter((m.channel_id == rev_id for m in wk.messages), dtype=bool,
-                         count=len(wk.messages))
-    msgs = [m for m, keep in zip(wk.messages, is_rev) if keep]
-    heads, counts = _decode_revolutions(msgs, S, channels, path)
+    n_rev = np.array([len(sc.rev) for sc in wk.chunks], dtype=np.int64)
+    base = np.concatenate(([0], np.cumsum(n_rev)))
+    for k, sc in enumerate(wk.chunks):
+        err = sc.decoded.error
+        if err is None:
+            continue
+        kind, i = err[0], int(base[k]) + err[1]
+        if kind == "message":
+            raise FormatError(f"revolution message {i} (log_time {err[2]}) does not decode: "
+                              f"{err[3]}", path, fault="message")
+        if kind == "counts":
+            raise FormatError(f"revolution message {i}, channel {err[2]}: {err[3]}", path,
+                              fault="message")
+        raise FormatError(f"revolution messages {i}..{int(base[k]) + err[2]}: samples "
+                          "outside the int16 count range", path, fault="message")
+    R = int(base[-1])
+    parts = [sc.decoded for sc in wk.chunks]
+    heads = np.concatenate([p.heads for p in parts]) if parts else np.zeros((0, 4), np.uint64)
+    overrange = (np.concatenate([p.overrange for p in parts]) if parts
+                 else np.zeros((0, C), bool))
+    values_at = (np.concatenate([p.values_at for p in parts]) if parts
+                 else np.zeros((0, C), np.int64))
+    stored = [(int(base[k]) + i, c, at, ln) for k, p in enumerate(parts)
+              for i, c, at, ln in p.stored]
     rev_index = heads[:, 0].astype(np.uint32)
     status = heads[:, 3].astype(np.uint16)
-    overrange = ((counts == -32768) | (counts == 32767)).any(axis=1)
 
     # What the archive lost: exact from the revolution count the writer recorded, else
     # at least one revolution per damaged region (the rev_index jump across it if known).
-    expected = layout.get("revolutions")
+    expected = ctx.layout.get("revolutions")
     if isinstance(expected, int):
-        archive_lost = max(expected - len(msgs), 0)
+        archive_lost = max(expected - R, 0)
     else:
-        before = np.concatenate(([0], np.cumsum(is_rev)))
+        # Revolutions before each damage site (sites fall between chunks).
+        msgs_end = np.cumsum([len(sc.channel_id) for sc in wk.chunks], dtype=np.int64)
         archive_lost = 0
         for site in wk.damage_sites:
-            k = int(before[site])
+            k = int(base[np.searchsorted(msgs_end, site, side="right")])
             if 0 < k < len(rev_index):
                 archive_lost += max(int(rev_index[k]) - int(rev_index[k - 1]) - 1, 1)
             else:
                 archive_lost += 1
+    bad_optional = ctx.bad_optional
     damaged = wk.damaged_records + wk.bad_metadata + bad_optional
     if wk.data_crc_ok is False and not (wk.damage_sites or wk.bad_metadata or bad_optional):
         damaged += 1  # a record outside the chunks (e.g. a message index) was damaged
     if wk.summary_crc_ok is False:
         damaged += 1
+
+    source_damage = ctx.source_damage
 
     def src(name, default=0):
         v = source_damage.get(name, default)
@@ -901,9 +1295,17 @@ def read_mcap(path) -> Recording:
         flagged_revolutions=rev_index[flagged].astype(int).tolist(),
         overrange_revolutions=rev_index[orange].astype(int).tolist(),
     )
+    source = McapChunks(
+        path,
+        chunk_offset=[sc.offset for sc in wk.chunks],
+        chunk_length=[sc.length for sc in wk.chunks],
+        chunk_crc=[sc.crc for sc in wk.chunks],
+        rev_chunk=np.repeat(np.arange(len(wk.chunks)), n_rev),
+        values_at=values_at, stored=stored, samples_per_rev=S,
+        scale=[c.scale for c in channels], offset=[c.offset for c in channels])
     return Recording(
-        path=path, header=header, samples_per_rev=S, channels=channels,
+        path=path, header=ctx.header, samples_per_rev=S, channels=channels,
         rev_index=rev_index, t_pulse_ns=heads[:, 1].astype(np.uint64),
         period_ns=heads[:, 2].astype(np.uint32), status=status, overrange=overrange,
-        damage=report, source=ArraySource(counts),
+        damage=report, source=source,
     )

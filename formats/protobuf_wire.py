@@ -37,6 +37,7 @@ __all__ = [
     "zigzag32",
     "unzigzag32",
     "iter_fields",
+    "iter_field_offsets",
     "FieldSpec",
     "MessageSpec",
     "file_descriptor_set",
@@ -227,6 +228,61 @@ def _read_varint(buf, pos: int, end: int) -> tuple[int, int]:
             raise WireError("varint longer than 10 bytes")
 
 
+def iter_field_offsets(buf, pos: int = 0, end: int | None = None
+                       ) -> Iterator[tuple[int, int, int, int]]:
+    """Walk the fields of one encoded message that lies at ``buf[pos:end]``, by offset.
+
+    Parameters
+    ----------
+    buf : bytes, memoryview or mmap
+        The buffer holding the message.
+    pos, end : int
+        The message's first byte and the byte after its last (default: all of ``buf``).
+
+    Yields
+    ------
+    number : int
+        Field number.
+    wire_type : int
+    value : int
+        The varint's value for wire type 0, else the length of the field's payload in
+        bytes (8 or 4 for fixed-size fields).
+    start : int
+        Offset of the value's first byte in ``buf`` (for a length-delimited field, of
+        its payload, after the length varint).
+
+    Raises
+    ------
+    WireError
+        Malformed encoding (truncated field, unknown wire type, field number 0).
+    """
+    mv = memoryview(buf)
+    end = len(mv) if end is None else end
+    while pos < end:
+        k, pos = _read_varint(mv, pos, end)
+        number, wt = k >> 3, k & 7
+        if number == 0:
+            raise WireError("field number 0")
+        if wt == WIRE_VARINT:
+            start = pos
+            value, pos = _read_varint(mv, pos, end)
+            yield number, wt, value, start
+        elif wt == WIRE_LEN:
+            n, pos = _read_varint(mv, pos, end)
+            if pos + n > end:
+                raise WireError(f"field {number} runs past the end of the message")
+            yield number, wt, n, pos
+            pos += n
+        elif wt in (WIRE_I64, WIRE_I32):
+            n = 8 if wt == WIRE_I64 else 4
+            if pos + n > end:
+                raise WireError(f"field {number} runs past the end of the message")
+            yield number, wt, n, pos
+            pos += n
+        else:
+            raise WireError(f"unsupported wire type {wt} in field {number}")
+
+
 def iter_fields(buf) -> Iterator[tuple[int, int, object]]:
     """Walk the fields of one encoded message.
 
@@ -249,29 +305,8 @@ def iter_fields(buf) -> Iterator[tuple[int, int, object]]:
         Malformed encoding (truncated field, unknown wire type, field number 0).
     """
     mv = memoryview(buf)
-    pos, end = 0, len(mv)
-    while pos < end:
-        k, pos = _read_varint(mv, pos, end)
-        number, wt = k >> 3, k & 7
-        if number == 0:
-            raise WireError("field number 0")
-        if wt == WIRE_VARINT:
-            value, pos = _read_varint(mv, pos, end)
-            yield number, wt, value
-        elif wt == WIRE_LEN:
-            n, pos = _read_varint(mv, pos, end)
-            if pos + n > end:
-                raise WireError(f"field {number} runs past the end of the message")
-            yield number, wt, mv[pos:pos + n]
-            pos += n
-        elif wt in (WIRE_I64, WIRE_I32):
-            n = 8 if wt == WIRE_I64 else 4
-            if pos + n > end:
-                raise WireError(f"field {number} runs past the end of the message")
-            yield number, wt, mv[pos:pos + n]
-            pos += n
-        else:
-            raise WireError(f"unsupported wire type {wt} in field {number}")
+    for number, wt, value, start in iter_field_offsets(mv):
+        yield number, wt, (value if wt == WIRE_VARINT else mv[start:start + value])
 
 
 # ------------------------------------------------------------------------------------

@@ -502,6 +502,165 @@ def test_archive_cut_before_the_header_metadata_is_refused(archives, tmp_path):
 
 
 # ------------------------------------------------------------------------------------
+# lazy reading: samples stay in the file
+# ------------------------------------------------------------------------------------
+def _eager_counts(path):
+    """All counts of an archive decoded independently of hhcctl's reader: google.protobuf
+    messages from the mcap library's CRC-checked reader, counts from values or stored."""
+    from mcap.reader import make_reader
+
+    hdr = _header()
+    scale = np.array([c["scale"] for c in hdr["channels"]])
+    offset = np.array([c["offset"] for c in hdr["channels"]])
+    with open(path, "rb") as f:
+        rows = list(make_reader(f, validate_crcs=True).iter_messages(topics=[TOPIC_REVOLUTION]))
+    cls = _message_class(rows[0][0])
+    out = np.empty((len(rows), S, len(NAMES)), np.int16)
+    for r, (_, _, msg) in enumerate(rows):
+        for i, ch in enumerate(cls.FromString(msg.data).channels):
+            if len(ch.counts):
+                out[r, :, i] = ch.counts
+            else:
+                v = np.array(ch.values, np.float32).astype(float)
+                out[r, :, i] = np.rint((v - offset[i]) / scale[i])
+    return out
+
+
+@pytest.mark.parametrize("comp, chunk_size", [("zstd", 1024), ("lz4", 8192),
+                                              ("none", 3000), ("zstd", 1 << 20)])
+def test_lazy_source_gives_the_eager_counts_for_random_positions(source, tmp_path, comp,
+                                                                 chunk_size):
+    from hhcctl.formats.mcap_archive import McapChunks
+
+    path = tmp_path / "lazy.mcap"
+    res = write_mcap(source, path, compression=comp, chunk_size=chunk_size, harmonics=(0, 1))
+    rec = read_mcap(path)
+    assert isinstance(rec.source, McapChunks)
+    assert (res.chunks == 1) == (chunk_size == 1 << 20)
+    eager = _eager_counts(path)
+    np.testing.assert_array_equal(eager, read_tdx(source).counts())
+    rng = np.random.default_rng(chunk_size)
+    sets = [np.arange(R), np.arange(R)[::-1], np.array([], np.int64), np.array([R - 1, 0, -1]),
+            np.array([7, 7, 7, 3])]
+    sets += [rng.integers(0, R, int(rng.integers(1, 2 * R))) for _ in range(25)]
+    sets += [np.sort(rng.choice(R, int(rng.integers(1, R)), replace=False)) for _ in range(10)]
+    for pos in sets:
+        got = rec.source.read(pos)
+        assert got.dtype == np.int16 and got.shape == (len(pos), S, len(NAMES))
+        np.testing.assert_array_equal(got, eager[pos])
+    for pos, chunk in rec.iter_chunks(5):
+        np.testing.assert_array_equal(chunk, eager[pos])
+    np.testing.assert_array_equal(rec.physical(slice(3, 9), ["T1", "Z2"]),
+                                  read_tdx(source).physical(slice(3, 9), ["T1", "Z2"]))
+    with pytest.raises(IndexError):
+        rec.source.read([R])
+
+
+def test_recording_from_an_archive_pickles_without_its_samples(archives, source):
+    import pickle
+
+    rec = read_mcap(archives["zstd"][0])
+    blob = pickle.dumps(rec)
+    assert len(pickle.dumps(rec.source)) < rec.counts().nbytes / 5  # offsets, not samples
+    back = pickle.loads(blob)
+    np.testing.assert_array_equal(back.counts(), read_tdx(source).counts())
+    np.testing.assert_array_equal(back.source.read([40, 2]), rec.source.read([40, 2]))
+    assert dataclasses.asdict(back.damage) == dataclasses.asdict(rec.damage)
+
+
+def _assert_changed(exc, path):
+    msg = str(exc.value)
+    assert "\n" not in msg and str(path) in msg and "changed since it was opened" in msg
+    assert exc.value.fault == "changed"
+
+
+@pytest.mark.parametrize("comp", COMPRESSIONS)
+def test_archive_changed_after_opening_is_refused_on_read(source, tmp_path, comp):
+    path = tmp_path / "live.mcap"
+    write_mcap(source, path, compression=comp, chunk_size=CHUNK)
+    rec = read_mcap(path)
+    revs = _chunk_revs(path)
+    by_index = {ri: i for i, ri in enumerate(rec.rev_index.tolist())}
+    off, n = _chunk_offsets(path)[3]
+    hit = [by_index[ri] for ri in revs[3]]
+    spared = [by_index[ri] for ri in revs[0] + revs[6]]
+    want = rec.counts()
+    # A flipped byte in one chunk: reads that need that chunk are refused, others are not.
+    data = bytearray(path.read_bytes())
+    data[off + n // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    np.testing.assert_array_equal(rec.source.read(spared), want[spared])
+    with pytest.raises(FormatError) as exc:
+        rec.counts(hit[:1])
+    _assert_changed(exc, path)
+    # Rewritten from other samples with the same layout: every chunk passes its own CRC,
+    # but is not the chunk the archive held.
+    other = tmp_path / "other.tdx"
+    src = read_tdx(source)
+    write_tdx(other, src.header, src.counts() ^ 1, rev_index=src.rev_index,
+              t_pulse_ns=src.t_pulse_ns, period_ns=src.period_ns, status=src.status)
+    write_mcap(other, path, compression=comp, chunk_size=CHUNK)
+    assert _chunk_offsets(path)[0] == _chunk_offsets(tmp_path / "live.mcap")[0]
+    assert read_mcap(path).n_revolutions == R  # a valid archive in its own right
+    with pytest.raises(FormatError) as exc:
+        rec.counts(spared)
+    _assert_changed(exc, path)
+    # Cut short, then gone.
+    path.write_bytes(data[:off + 10])
+    with pytest.raises(FormatError) as exc:
+        rec.counts(hit)
+    _assert_changed(exc, path)
+    path.unlink()
+    with pytest.raises(FormatError) as exc:
+        rec.counts([0])
+    _assert_changed(exc, path)
+
+
+def test_change_is_caught_in_chunks_written_without_a_crc(archives, source, tmp_path):
+    """A chunk whose uncompressed CRC is 0 (not written) gets one computed when opened."""
+    data = bytearray(archives["none"][0].read_bytes())
+    chunks = _chunk_offsets(archives["none"][0])
+    for off, n in chunks:
+        data[off + 9 + 24:off + 9 + 28] = bytes(4)  # Chunk.uncompressed_crc
+    path = tmp_path / "nocrc.mcap"
+    path.write_bytes(bytes(data))
+    rec = read_mcap(path)
+    _assert_same_revolutions(rec, read_tdx(source))
+    off, n = chunks[2]
+    data[off + n - 50] ^= 0x01
+    path.write_bytes(bytes(data))
+    revs = _chunk_revs(archives["none"][0])[2]
+    pos = [i for i, ri in enumerate(rec.rev_index.tolist()) if ri in revs]
+    assert pos
+    with pytest.raises(FormatError) as exc:
+        rec.counts(pos)
+    _assert_changed(exc, path)
+
+
+def test_metadata_after_the_chunks_reads_the_same(archives, source, tmp_path):
+    """Header and layout met only after the chunks: the reader decodes those chunks again."""
+    path = archives["zstd"][0]
+    data = path.read_bytes()
+    records = _records(path)
+    meta = [(off, n) for op, off, n in records if op == 0x0C and off < records[-1][1]]
+    data_end = [off for op, off, n in records if op == 0x0F][0]
+    assert meta and meta[0][0] < _chunk_offsets(path)[0][0]  # written before the chunks
+    moved = b"".join(data[o:o + n] for o, n in meta)
+    keep = b"".join(data[o:o + n] for op, o, n in records
+                    if o < data_end and (o, n) not in meta)
+    head = data[:8] + keep + moved
+    body = head + struct.pack("<BQI", 0x0F, 4, zlib.crc32(head))
+    out = tmp_path / "late.mcap"
+    out.write_bytes(body + data[data_end + 13:])
+    assert len(out.read_bytes()) == len(data)  # the summary offsets still hold
+    rec = read_mcap(out)
+    ref = read_mcap(path)
+    assert rec.header == ref.header
+    _assert_same_revolutions(rec, read_tdx(source))
+    assert dataclasses.asdict(rec.damage) == dataclasses.asdict(ref.damage)
+
+
+# ------------------------------------------------------------------------------------
 # refusals
 # ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("content, fault", [
