@@ -7,7 +7,7 @@ keeps everything it makes in a work folder (layout in docs/loop.md):
 2. the automatic identification cycle: random controls within the limits, push, wait
    for the transient to settle (at least ``min_settle_s`` of rotor time and the rig's
    settled flag, then a steady verdict of the recording), record, N times; identify T;
-3. controller steps: solve, show the proposal with its predicted effect, ask the
+3. all dynamic inputs back to zero (as the paper did), then controller steps: solve, show the proposal with its predicted effect, ask the
    operator (or approve automatically: closed loop), push, settle, record, analyse,
    compare the achieved reduction with the prediction; optionally re-identify T with the
    new point;
@@ -489,6 +489,15 @@ def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, Ri
         if ("step", k) in run.done:
             current = wd / run.done[("step", k)]["path"]
             k0 = k + 1
+    if k0 == 1 and s.steps and run.find("pushed", step=1) is None:
+        # As in the paper: all dynamic inputs back to zero before the controller starts,
+        # so the rig applies what the first proposal starts from (the baseline's state).
+        try:
+            n = len(_gamma_from(baseline["controls"], s.mode))
+            run.client.set_controls(s.mode, [0.0] * n, thrust_compensation=s.thrust_compensation,
+                                    command_id=f"{run_id}-zero")
+        except (RigRefused, RigTimeout, OSError) as exc:
+            return fault(exc)
     for k in range(k0, s.steps + 1):
         ppath = wd / "proposals" / f"step-{k:02d}.json"
         ppath.parent.mkdir(exist_ok=True)

@@ -57,9 +57,8 @@ def test_operator_refusal_stops_and_leaves_the_rig_as_it_was(rig, tmp_path):
                    confirm=lambda text: asked.append(text) or False)
     assert res.stop_reason == "refused" and len(asked) == 1
     assert "Proposal" in asked[0]
-    # the last identification point is what the rig still applies: nothing was pushed
-    last_ident = res.identification[-1]["controls"]["offsets_deg"]
-    assert res.final_controls["offsets_deg"] == pytest.approx(last_ident)
+    # the inputs were zeroed before the controller (as in the paper) and nothing was pushed
+    assert res.final_controls["offsets_deg"] == pytest.approx([0.0] * 4)
     assert "pushed" not in _events(tmp_path / "w")
 
 
