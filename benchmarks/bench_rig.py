@@ -4,12 +4,20 @@ Runs the emulator as ``hhcctl rig serve`` in its own process on 127.0.0.1 (so th
 has its own interpreter lock, as a real rig has its own computer), and measures:
 
 1. push round trip (send set-controls, rig validates, applies and logs, ack) over
-   1000 pushes, one per ms (below the rig's rate limit): p50, p99, max; baseline in the same run: a bare UDP echo round trip
-   between two processes, and the codec's encode+decode time;
+   1000 pushes, one per ms (below the rig's rate limit), each a new target, so the
+   rig's slew ramp (and the plant's costliest revolutions) runs the whole time: p50,
+   p99, max; baselines in the same run: a bare UDP echo round trip between two
+   processes, back to back and paced like the pushes (one per ms, sleeping between),
+   and the codec's encode+decode time;
 2. the per-revolution stream at real time (17.5 rev/s) for 60 s: summaries received,
    lost, revolution gaps;
 3. the plant speed-up under ``--speed``: revolutions per wall-clock second against
    17.5, and the bare plant (``RotorPlant.run(1)`` in a loop) as baseline.
+
+Every section also reports the machine's load while it ran (``machine``): CPU cores
+busy in the benchmark's own processes (the emulator and its plant process included)
+and in all others, with the busiest other processes named, so a figure spoiled by a
+neighbour is visible as such.
 
 Usage: ``python benchmarks/bench_rig.py [--quick] [--out FILE.json]``.
 """
@@ -26,6 +34,7 @@ import tempfile
 import time
 
 import numpy as np
+import psutil
 
 from hhcctl.hil import protocol as P
 from hhcctl.hil.client import RigClient
@@ -70,7 +79,47 @@ class Served:
         self.proc.wait(10)
 
 
-def _echo_baseline(n: int) -> np.ndarray:
+def _cpu_by_pid() -> dict:
+    out = {}
+    for p in psutil.process_iter(["cmdline", "name"]):
+        try:
+            t = p.cpu_times()
+            out[p.pid] = (t.user + t.system, " ".join(p.info["cmdline"] or [p.info["name"] or "?"])[:120])
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            pass
+    return out
+
+
+def _own_pids() -> set:
+    me = psutil.Process()
+    return {me.pid} | {c.pid for c in me.children(recursive=True)}
+
+
+class MachineLoad:
+    """CPU use of this benchmark's processes and of everything else over one section."""
+
+    def __init__(self):
+        self.t0, self.cpu0 = time.monotonic(), _cpu_by_pid()
+
+    def result(self) -> dict:
+        cpu1, dt = _cpu_by_pid(), max(time.monotonic() - self.t0, 1e-9)
+        own = _own_pids()
+        mine, others = 0.0, []
+        for pid, (t, cmd) in cpu1.items():
+            d = t - self.cpu0.get(pid, (0.0, ""))[0]
+            if pid in own:
+                mine += d
+            elif d > 0:
+                others.append((d, pid, cmd))
+        others.sort(reverse=True)
+        return {"seconds": round(dt, 2), "cores": psutil.cpu_count(), "own_cores_busy": round(mine / dt, 3),
+                "other_cores_busy": round(sum(o[0] for o in others) / dt, 3),
+                "loadavg_1min": round(os.getloadavg()[0], 2),
+                "busiest_others": [{"pid": pid, "cores_busy": round(d / dt, 3), "cmd": cmd}
+                                   for d, pid, cmd in others[:3] if d / dt >= 0.02]}
+
+
+def _echo_baseline(n: int, paced: bool = False) -> np.ndarray:
     code = ("import socket,sys\ns=socket.socket(socket.AF_INET,socket.SOCK_DGRAM)\ns.bind(('127.0.0.1',0))\n"
             "print(s.getsockname()[1],flush=True)\n"
             "while True:\n d,a=s.recvfrom(65536)\n if d==b'q': break\n s.sendto(d,a)\n")
@@ -80,7 +129,13 @@ def _echo_baseline(n: int) -> np.ndarray:
     s.connect(("127.0.0.1", port))
     payload = b"x" * 400  # about the size of a set-controls datagram
     out = np.empty(n)
+    nxt = time.perf_counter()
     for i in range(n):
+        if paced:  # as the pushes are paced: the echo process sleeps between datagrams
+            nxt += 1e-3
+            pause = nxt - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
         t = time.perf_counter()
         s.send(payload)
         s.recv(65536)
@@ -94,6 +149,7 @@ def _echo_baseline(n: int) -> np.ndarray:
 def bench_push(key_path, work, n: int) -> dict:
     key = load_key(key_path)
     echo = _echo_baseline(n)
+    echo_paced = _echo_baseline(n, paced=True)
     f = P.Frame(P.MsgType.SET_CONTROLS, 5, 1, time.time_ns(),
                 {"command_id": "abcdef012345-0011aabb", "mode": "tracking", "gamma_deg": [0.1, -0.1, 0.05, 0.0]})
     t = time.perf_counter()
@@ -102,6 +158,7 @@ def bench_push(key_path, work, n: int) -> dict:
     codec_us = (time.perf_counter() - t) / 2000 * 1e6
     rig = Served(key_path, work, speed=1.0)
     try:
+        load = MachineLoad()
         rtt = np.empty(n)
         with RigClient(rig.address, key, timeout_s=2.0, retry_s=0.5) as c:
             for i in range(50):  # warm up
@@ -121,20 +178,25 @@ def bench_push(key_path, work, n: int) -> dict:
                 rtt[i] = time.perf_counter() - t
             retries = c.attempts - attempts0 - n
             st = c.status()
+        machine = load.result()
     finally:
         rig.close()
     return {"pushes": n, "p50_ms": float(np.percentile(rtt, 50) * 1e3), "p99_ms": float(np.percentile(rtt, 99) * 1e3),
             "max_ms": float(rtt.max() * 1e3), "retries": int(retries),
-            "rig_commands_applied": st.raw["commands_applied"],
+            "rig_commands_applied": st.raw["commands_applied"], "rig_revolutions": st.raw["revolutions"],
+            "plant": st.raw.get("plant", "thread"),
             "baseline_udp_echo_p50_ms": float(np.percentile(echo, 50) * 1e3),
             "baseline_udp_echo_p99_ms": float(np.percentile(echo, 99) * 1e3),
-            "codec_encode_decode_us": codec_us, "goal_p99_ms": 2.0}
+            "baseline_udp_echo_paced_p50_ms": float(np.percentile(echo_paced, 50) * 1e3),
+            "baseline_udp_echo_paced_p99_ms": float(np.percentile(echo_paced, 99) * 1e3),
+            "codec_encode_decode_us": codec_us, "goal_p99_ms": 2.0, "machine": machine}
 
 
 def bench_stream(key_path, work, duration_s: float) -> dict:
     key = load_key(key_path)
     rig = Served(key_path, work, speed=1.0)
     try:
+        load = MachineLoad()
         with RigClient(rig.address, key, timeout_s=2.0) as c:
             got, lost, rev_gaps, revs = 0, 0, 0, []
             t0 = time.monotonic()
@@ -145,10 +207,11 @@ def bench_stream(key_path, work, duration_s: float) -> dict:
                     rev_gaps += 1
                 revs.append(s["rev"])
             elapsed = time.monotonic() - t0
+        machine = load.result()
     finally:
         rig.close()
     return {"duration_s": duration_s, "summaries": got, "lost": lost, "rev_gaps": rev_gaps,
-            "rate_rev_per_s": got / elapsed, "expected_rev_per_s": 17.5}
+            "rate_rev_per_s": got / elapsed, "expected_rev_per_s": 17.5, "machine": machine}
 
 
 def bench_speed(key_path, work, duration_s: float, speeds=(10.0, 1000.0)) -> dict:
@@ -164,6 +227,7 @@ def bench_speed(key_path, work, duration_s: float, speeds=(10.0, 1000.0)) -> dic
         n += 1
     bare = n / (time.perf_counter() - t) / 17.5
     out = {"bare_plant_speedup": bare}
+    load = MachineLoad()
     for speed in speeds:
         rig = Served(key_path, work, speed=speed)
         try:
@@ -176,6 +240,7 @@ def bench_speed(key_path, work, duration_s: float, speeds=(10.0, 1000.0)) -> dic
         finally:
             rig.close()
         out[f"speed_{speed:g}x_achieved"] = (s1["plant_time_s"] - s0["plant_time_s"]) / elapsed
+    out["machine"] = load.result()
     return out
 
 

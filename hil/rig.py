@@ -233,15 +233,39 @@ class _Recording:
         return out
 
 
+def _dynamic_list(controls: dict) -> list[float]:
+    hhc = controls.get("hhc_deg", {})
+    return ([float(v) for v in controls["offsets_deg"]]
+            + [float(v) for n in HHC_HARMONICS for v in hhc.get(n, (0.0, 0.0))])
+
+
 def dynamic_vector(controls: dict) -> np.ndarray:
     """The dynamic inputs of a header ``controls`` dict as one vector, deg.
 
     Order: ``offsets_deg`` of blades 1..N_b, then ``2c, 2s, 3c, 3s, 4c, 4s, 5c, 5s``.
     """
-    hhc = controls.get("hhc_deg", {})
-    return np.array(list(controls["offsets_deg"])
-                    + [float(v) for n in HHC_HARMONICS for v in hhc.get(n, (0.0, 0.0))],
-                    dtype=float)
+    return np.array(_dynamic_list(controls), dtype=float)
+
+
+def _dynamic_distance(a: dict, b: dict) -> float:
+    """Largest change of one dynamic input between two controls dicts, deg.
+
+    Plain Python on 12 numbers: on the set-controls path, where numpy's per-call
+    overhead would be most of the cost.
+    """
+    return max((abs(x - y) for x, y in zip(_dynamic_list(a), _dynamic_list(b))), default=0.0)
+
+
+def _copy_tree(x):
+    """Deep copy of a JSON-like tree (dicts, lists, tuples, scalars); ``copy.deepcopy``
+    does the same several times slower."""
+    if isinstance(x, dict):
+        return {k: _copy_tree(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_copy_tree(v) for v in x]
+    if isinstance(x, tuple):
+        return tuple(_copy_tree(v) for v in x)
+    return x
 
 
 def hhc_form(c: float, s: float, constraint: str) -> float:
@@ -258,7 +282,7 @@ def hhc_form(c: float, s: float, constraint: str) -> float:
 
 
 def _with_dynamic(controls: dict, vec: np.ndarray) -> dict:
-    out = copy.deepcopy(controls)
+    out = _copy_tree(controls)
     nb = len(controls["offsets_deg"])
     out["offsets_deg"] = [float(v) for v in vec[:nb]]
     out["hhc_deg"] = {n: [float(vec[nb + 2 * i]), float(vec[nb + 2 * i + 1])]
@@ -490,13 +514,13 @@ class Rig:
         if self._active is not None:
             raise _Refuse("busy", f"recording {self._active.record_id} in progress")
         self._check_limits(mode, gamma)
-        new = copy.deepcopy(self.target)
+        new = _copy_tree(self.target)
         if mode == "tracking":
             new["offsets_deg"] = gamma
         else:
             new["hhc_deg"] = {h: [gamma[2 * i], gamma[2 * i + 1]] for i, h in enumerate(HHC_HARMONICS)}
         new["thrust_compensation"] = comp
-        step = np.max(np.abs(dynamic_vector(new) - dynamic_vector(self.target)), initial=0.0)
+        step = _dynamic_distance(new, self.target) if self.limits.max_step_deg > 0 else 0.0
         if self.limits.max_step_deg > 0 and step > self.limits.max_step_deg + LIMIT_TOL_DEG:
             raise _Refuse("limit", f"step of {step:.4f} deg exceeds the rig's max step "
                                    f"{self.limits.max_step_deg:g} deg")
@@ -505,7 +529,7 @@ class Rig:
             # The compensation is a feed-forward switch in the control software, not an
             # actuator: it changes at once.
             self.applied["thrust_compensation"] = comp
-            self._plant_call("set_controls", copy.deepcopy(self.applied))
+            self._plant_call("set_controls", _copy_tree(self.applied))
         self._commands[cid] = fingerprint
         if len(self._commands) > _MAX_COMMAND_IDS:
             self._commands.popitem(last=False)
@@ -515,9 +539,9 @@ class Rig:
         return self._controls_ack(cid, duplicate=False)
 
     def _controls_ack(self, cid: str, duplicate: bool) -> dict:
-        remaining = float(np.max(np.abs(dynamic_vector(self.target) - dynamic_vector(self.applied)), initial=0.0))
+        remaining = _dynamic_distance(self.target, self.applied)
         return {"command_id": cid, "duplicate": duplicate,
-                "controls": copy.deepcopy(self.applied), "target": copy.deepcopy(self.target),
+                "controls": _copy_tree(self.applied), "target": _copy_tree(self.target),
                 "ramping": remaining > _TOL, "ramp_s": remaining / self.limits.slew_deg_per_s}
 
     def _check_limits(self, mode: str, gamma: list[float]) -> None:
@@ -614,13 +638,12 @@ class Rig:
         # Along the straight line, so every component arrives at the same time.
         new = t if m <= step else a + d * (step / m)
         self.applied = _with_dynamic(self.applied, new)
-        self._plant_call("set_controls", copy.deepcopy(self.applied))
+        self._plant_call("set_controls", _copy_tree(self.applied))
 
     @property
     def ramping(self) -> bool:
         """True while the applied controls are still moving towards the target."""
-        return bool(np.max(np.abs(dynamic_vector(self.target) - dynamic_vector(self.applied)),
-                           initial=0.0) > _TOL)
+        return _dynamic_distance(self.target, self.applied) > _TOL
 
     def step(self, n_revs: int = 1) -> list[tuple[object, bytes]]:
         """Advance the plant by revolutions, one at a time.
@@ -767,7 +790,7 @@ class Rig:
             ``ramping``, ``settled``, ``counters`` ``{"accepted": {type: n},
             "refused": {reason: n}}``, ``watchdog``, ``recording``, ``limits``, ...
         """
-        return {"controls": copy.deepcopy(self.applied), "target": copy.deepcopy(self.target),
+        return {"controls": _copy_tree(self.applied), "target": _copy_tree(self.target),
                 "ramping": self.ramping, "settled": self._plant_settled and not self.ramping,
                 "counters": {"accepted": dict(self.accepted), "refused": dict(self.refused)},
                 "commands_applied": self.commands_applied, "last_command_id": self.last_command_id,

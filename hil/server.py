@@ -1,11 +1,13 @@
 """The META rig emulator on UDP: sockets, pacing and logs around :class:`hhcctl.hil.rig.Rig`.
 
-One thread owns the rig state and does, forever: drain and serve every pending datagram;
-start the next plant revolution when it is due (at the rotor's own period divided by
-``speed``); when it is done, finish its book-keeping and send its summary to the
-subscribers. The revolution itself is computed by a worker thread that touches only the
-plant, so a command is served while the plant computes (a revolution under new controls
-costs the plant a few ms); the rig state needs no locks because only one thread owns it.
+One thread owns the rig state and does, forever: drain and serve every pending datagram
+(answer first, then log); start the next plant revolution when it is due (at the rotor's
+own period divided by ``speed``); when it is done, finish its book-keeping and send its
+summary to the subscribers. The revolution itself is computed by the plant in its own
+process (:mod:`hhcctl.hil.plant_host`; a worker thread for a plant that cannot be
+pickled), so a command is served while the plant computes, without waiting for the
+plant's interpreter lock (a revolution under new controls costs the plant a few ms);
+the rig state needs no locks because only one thread owns it.
 
 Every accepted and refused datagram is logged on the ``hhcctl.hil.server`` logger.
 """
@@ -33,6 +35,64 @@ log = logging.getLogger("hhcctl.hil.server")
 _DRAIN_MAX = 256
 
 
+class _ThreadRunner:
+    """Revolutions in a worker thread of this process (a plant that cannot be pickled).
+
+    The same asynchronous interface as :class:`hhcctl.hil.plant_host.PlantHost`.
+    """
+
+    def __init__(self, plant):
+        self.plant = plant
+        self._jobs: queue.Queue = queue.Queue()
+        self._result = None
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._thread = threading.Thread(target=self._work, name="hhcctl-plant", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            n = self._jobs.get()
+            if n is None:
+                return
+            try:
+                self._result = ("ok", self.plant.run(n))
+            except BaseException as exc:  # handed to the serving thread, which raises it
+                self._result = ("err", exc)
+            self._wake_w.send(b"x")
+
+    def begin_run(self, n_revs: int = 1) -> None:
+        self._result = None
+        self._jobs.put(int(n_revs))
+
+    def fileno(self) -> int:
+        return self._wake_r.fileno()
+
+    def run_ready(self) -> bool:
+        return self._result is not None
+
+    def end_run(self, timeout: float = 5.0):
+        deadline = time.monotonic() + timeout
+        while self._result is None and time.monotonic() < deadline:
+            select.select([self._wake_r], [], [], 0.01)
+        try:
+            self._wake_r.recv(64)
+        except BlockingIOError:
+            pass
+        if self._result is None:
+            raise RuntimeError(f"plant revolution did not finish within {timeout:g} s")
+        (kind, value), self._result = self._result, None
+        if kind == "err":
+            raise value
+        return value
+
+    def close(self) -> None:
+        self._jobs.put(None)
+        self._thread.join(5)
+        self._wake_r.close()
+        self._wake_w.close()
+
+
 class RigServer:
     """A UDP endpoint serving one :class:`Rig`.
 
@@ -45,9 +105,16 @@ class RigServer:
         UDP port; 0 picks a free one.
     speed : float, optional
         Plant speed relative to real time (1.0 = 17.5 rev/s for the Bo105 rotor).
+    plant_process : bool, optional
+        Run the plant in its own process (:class:`hhcctl.hil.plant_host.PlantHost`, the
+        default), so that serving datagrams never waits for a revolution; False, or a
+        plant that cannot be pickled, runs it in a worker thread of this process. Until
+        :meth:`close`, ``rig.plant`` is then the stand-in; afterwards it is the plant
+        again, in the state the child left it.
     """
 
-    def __init__(self, rig: Rig, bind: str = "127.0.0.1", port: int = DEFAULT_PORT, speed: float = 1.0):
+    def __init__(self, rig: Rig, bind: str = "127.0.0.1", port: int = DEFAULT_PORT, speed: float = 1.0,
+                 *, plant_process: bool = True):
         if not speed > 0:
             raise InputError(f"speed must be > 0, got {speed}")
         self.rig = rig
@@ -64,7 +131,19 @@ class RigServer:
         self.revolutions = 0
         self.datagrams = 0
         self._t0 = time.monotonic()
-        rig.info.update({"speed": self.speed, "address": "%s:%d" % self.address})
+        self._host = None
+        self._own_plant = rig.plant
+        if plant_process:
+            from hhcctl.hil.plant_host import PlantHost, PlantHostError
+
+            try:
+                self._host = PlantHost(rig.plant)
+            except PlantHostError as exc:
+                log.warning("plant runs in a thread of the serving process: %s", exc)
+            else:
+                rig.plant = self._host
+        rig.info.update({"speed": self.speed, "address": "%s:%d" % self.address,
+                         "plant": "process" if self._host is not None else "thread"})
 
     @property
     def address(self) -> tuple[str, int]:
@@ -76,7 +155,12 @@ class RigServer:
         self._stop.set()
 
     def close(self) -> None:
+        """Close the socket and end the plant process (``rig.plant`` is the plant again)."""
         self.sock.close()
+        if self._host is not None:
+            host, self._host = self._host, None
+            plant = host.close()
+            self.rig.plant = plant if plant is not None else self._own_plant
 
     def _send(self, addr, data: bytes) -> None:
         try:
@@ -96,6 +180,10 @@ class RigServer:
             n += 1
             self.datagrams += 1
             h = self.rig.handle(data, addr)
+            if h.reply is not None:
+                # Answer first, log afterwards: the log's file write is not on the
+                # round trip.
+                self._send(addr, h.reply)
             if log.isEnabledFor(logging.INFO):
                 if h.accepted:
                     log.info("accepted %s link=%d seq=%d from %s:%d", h.type, h.link_id, h.seq, *addr[:2])
@@ -103,25 +191,12 @@ class RigServer:
                     log.info("refused %s (%s) type=%s link=%d seq=%d from %s:%d len=%d%s", h.reason,
                              h.detail, h.type, h.link_id, h.seq, *addr[:2], len(data),
                              "" if h.reply else " no reply")
-            if h.reply is not None:
-                self._send(addr, h.reply)
         return n
-
-    def _plant_worker(self) -> None:
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            try:
-                self._result = self.rig.plant.run(1)
-            except BaseException as exc:  # handed to the serving thread, which raises it
-                self._result = exc
-            self._wake_w.send(b"x")
 
     def serve(self, duration_s: float | None = None) -> None:
         """Serve until :meth:`stop` is called (or ``duration_s`` of wall time passes).
 
-        The plant's revolution runs in a worker thread between
+        The plant's revolution runs in the plant process (or worker thread) between
         :meth:`Rig.begin_step` and :meth:`Rig.finish_step`, so datagrams are served
         while it computes.
 
@@ -129,12 +204,7 @@ class RigServer:
         ----------
         duration_s : float, optional
         """
-        self._jobs: queue.Queue = queue.Queue()
-        self._result = None
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        worker = threading.Thread(target=self._plant_worker, name="hhcctl-plant", daemon=True)
-        worker.start()
+        runner = self._host if self._host is not None else _ThreadRunner(self.rig.plant)
         start = time.monotonic()
         next_due = start
         end = None if duration_s is None else start + duration_s
@@ -146,14 +216,9 @@ class RigServer:
                 now = time.monotonic()
                 if end is not None and now >= end:
                     break
-                if busy and self._result is not None:
-                    try:
-                        self._wake_r.recv(64)
-                    except BlockingIOError:
-                        pass
-                    revs, self._result, busy = self._result, None, False
-                    if isinstance(revs, BaseException):
-                        raise revs
+                if busy and runner.run_ready():
+                    busy = False
+                    revs = runner.end_run()
                     for addr, data in self.rig.finish_step(revs):
                         self._send(addr, data)
                     self.revolutions += 1
@@ -168,28 +233,25 @@ class RigServer:
                 if not busy and now >= next_due:
                     self.rig.begin_step()
                     busy = True
-                    self._jobs.put(1)
+                    runner.begin_run(1)
                     continue
                 wait = 0.05 if busy else min(next_due - now, 0.05)
                 if end is not None:
                     wait = min(wait, max(end - now, 0.0))
                 try:
-                    select.select([self.sock, self._wake_r], [], [], max(wait, 0.0))
+                    select.select([self.sock, runner], [], [], max(wait, 0.0))
                 except (OSError, ValueError):
                     if self._stop.is_set():
                         break
                     raise
         finally:
             if busy:  # let the revolution in flight finish before the plant is left alone
-                worker_join_deadline = time.monotonic() + 5
-                while self._result is None and time.monotonic() < worker_join_deadline:
-                    time.sleep(0.001)
-                if self._result is not None and not isinstance(self._result, BaseException):
-                    self.rig.finish_step(self._result)
-            self._jobs.put(None)
-            worker.join(5)
-            self._wake_r.close()
-            self._wake_w.close()
+                try:
+                    self.rig.finish_step(runner.end_run())
+                except Exception as exc:  # already leaving; the first error is the one raised
+                    log.warning("last plant revolution lost: %s", exc)
+            if runner is not self._host:
+                runner.close()
 
 
 def make_rig(scenario, key, *, limits=None, export_dir=None, seed=None, plant=None) -> Rig:
@@ -262,16 +324,18 @@ class ServerHandle:
 
 
 def start_in_thread(scenario, key, *, port: int = 0, speed: float = 1.0, bind: str = "127.0.0.1",
-                    limits=None, export_dir=None, seed=None, plant=None) -> ServerHandle:
+                    limits=None, export_dir=None, seed=None, plant=None,
+                    plant_process: bool = True) -> ServerHandle:
     """Start an emulated rig on loopback in a daemon thread (for ``loop``, ``demo``, tests).
 
     Parameters are those of :func:`make_rig` and :class:`RigServer`; ``port=0`` picks a
-    free port. Returns a :class:`ServerHandle` with ``.address`` and ``.stop()``.
+    free port. The plant runs in its own process (``plant_process``). Returns a
+    :class:`ServerHandle` with ``.address`` and ``.stop()``.
     """
     if export_dir is not None:
         os.makedirs(export_dir, exist_ok=True)
     rig = make_rig(scenario, key, limits=limits, export_dir=export_dir, seed=seed, plant=plant)
-    server = RigServer(rig, bind=bind, port=port, speed=speed)
+    server = RigServer(rig, bind=bind, port=port, speed=speed, plant_process=plant_process)
     thread = threading.Thread(target=server.serve, name="hhcctl-rig", daemon=True)
     thread.start()
     return ServerHandle(server.address, server, thread)
