@@ -296,12 +296,13 @@ class RotorModel:
         return self.inflow_fs + lam0 * shape
 
     # ------------------------------------------------------------------ loads
-    def blade_loads(self, u: np.ndarray, lam0) -> dict:
-        """Blade flap response and root loads in the rotating frame.
+    def _flap(self, u: np.ndarray, lam0) -> tuple:
+        """Flap response and the loads normal to the disc: what thrust needs, no more.
 
-        Returns a dict of arrays (N_b, n_psi): ``beta`` (rad), ``shear_z`` (N, up),
-        ``flap_moment`` (N m, hub moment about the blade's -y axis), ``radial`` (N,
-        outward), ``lag`` (N, in the direction of rotation), ``torque`` (N m about z).
+        Returns ``(theta, lam, beta, dbeta, up, shear_z)``; shared by
+        :meth:`blade_loads` and :meth:`thrust`, so that both compute ``shear_z`` by the
+        very same operations (the inflow iteration needs only thrust, and skipping the
+        in-plane loads there makes it about a third cheaper without changing a bit).
         """
         th = self.blade_pitch(u)                                     # (B, N)
         tab = np.radians(np.asarray(self.dissimilarity.tab_deg, dtype=float)
@@ -319,11 +320,22 @@ class RotorModel:
         up = (lam[None] + re[None, None, :] * dbeta[:, :, None]
               + self.mu * beta[:, :, None] * np.cos(self.psi)[None, :, None])
         lift = self.q_lift * (theta * (ut * aut)[None] - up * aut[None])          # N/m
+        shear_z = self.rotor.radius_m * (lift @ w) - self.s_beta * self.rotor.omega ** 2 * ddbeta
+        return theta, lam, beta, dbeta, up, shear_z
+
+    def blade_loads(self, u: np.ndarray, lam0) -> dict:
+        """Blade flap response and root loads in the rotating frame.
+
+        Returns a dict of arrays (N_b, n_psi): ``beta`` (rad), ``shear_z`` (N, up),
+        ``flap_moment`` (N m, hub moment about the blade's -y axis), ``radial`` (N,
+        outward), ``lag`` (N, in the direction of rotation), ``torque`` (N m about z).
+        """
+        theta, lam, beta, dbeta, up, shear_z = self._flap(u, lam0)
+        ut, aut, w = self.ut, self.abs_ut, self.w
         fx = (self.q_lift * (theta * up * aut[None] - self.sgn_ut[None] * up ** 2)
               + self.q_drag * (ut * aut)[None])                                  # drag dir.
         rr = self.rotor.radius_m
         om2 = self.rotor.omega ** 2
-        shear_z = rr * (lift @ w) - self.s_beta * om2 * ddbeta
         flap_moment = self.k_beta * beta + self.e * rr * shear_z
         cor = 2.0 * om2 * beta * dbeta
         lag = -rr * (fx @ w) + self.s_beta * cor
@@ -334,14 +346,18 @@ class RotorModel:
         return {"beta": beta, "shear_z": shear_z, "flap_moment": flap_moment,
                 "radial": radial, "lag": lag, "torque": torque}
 
+    def _blade_index(self) -> np.ndarray:
+        # Blade b at fixed azimuth psi_k is at its own azimuth psi_k + 2 pi (b-1)/N_b.
+        nb = self.rotor.blades
+        return (np.arange(self.n_psi)[None, :] + self.shift * np.arange(nb)[:, None]) % self.n_psi
+
     def hub_time(self, u: np.ndarray, lam0) -> np.ndarray:
         """Fixed-frame hub loads over one revolution, shape (6, n_psi), LOADS order.
 
         Blade b at fixed azimuth psi_k is at its own azimuth psi_k + 2 pi (b-1)/N_b.
         """
         bl = self.blade_loads(u, lam0)
-        nb = self.rotor.blades
-        idx = (np.arange(self.n_psi)[None, :] + self.shift * np.arange(nb)[:, None]) % self.n_psi
+        idx = self._blade_index()
         pb = self.psi[idx]                                            # blade azimuths
         take = {k: np.take_along_axis(v, idx, axis=1) for k, v in bl.items()}
         c, s = np.cos(pb), np.sin(pb)
@@ -356,8 +372,8 @@ class RotorModel:
         return np.stack([fx, fy, fz, mx, my, mz])
 
     def thrust(self, u: np.ndarray, lam0) -> float:
-        """Mean vertical force Fz, N."""
-        return self.hub_time(u, lam0)[2].mean()
+        """Mean vertical force Fz, N (bit for bit ``hub_time(u, lam0)[2].mean()``)."""
+        return np.take_along_axis(self._flap(u, lam0)[5], self._blade_index(), axis=1).sum(0).mean()
 
     def inflow_residual(self, u, lam0):
         """g = lambda_0 - C_T / (2 sqrt(mu^2 + lambda^2)) (momentum theory, Johnson ch. 4)."""
