@@ -685,7 +685,7 @@ class _Decoded:
     heads: np.ndarray       # (n, 4) u8: rev_index, t_pulse_ns, period_ns, status
     overrange: np.ndarray   # (n, C) bool
     values_at: np.ndarray   # (n, C) i8: offset of each channel's packed floats in the chunk
-    stored: list            # (message, channel, offset, length) of stored packed counts
+    stored: np.ndarray      # (k, 4) i8: message, channel, offset, length of stored counts
     error: tuple | None = None
 
 
@@ -703,7 +703,8 @@ def _decode_chunk(data, offsets, lengths, log_times, S: int, channels) -> _Decod
     values_at = np.zeros((n, C), dtype=np.int64)
     stored = {}
     mv = memoryview(data)
-    bad = _Decoded(heads[:0], np.zeros((0, C), bool), values_at[:0], [])
+    bad = _Decoded(heads[:0], np.zeros((0, C), bool), values_at[:0],
+                   np.zeros((0, 4), np.int64))
     for i, (a, length) in enumerate(zip(offsets.tolist(), lengths.tolist())):
         try:
             got = []
@@ -733,8 +734,9 @@ def _decode_chunk(data, offsets, lengths, log_times, S: int, channels) -> _Decod
         except (WireError, UnicodeDecodeError, OverflowError) as exc:
             bad.error = ("message", i, int(log_times[i]), str(exc))
             return bad
-    stored_list = [(i, c, at, ln) for (i, c), (at, ln) in sorted(stored.items()) if c < C]
-    counts = _recover_counts(mv, values_at, stored_list, S, scale, offset)
+    stored = np.array([(i, c, at, ln) for (i, c), (at, ln) in sorted(stored.items()) if c < C],
+                      dtype=np.int64).reshape(-1, 4)
+    counts = _recover_counts(mv, values_at, stored.tolist(), S, scale, offset)
     if isinstance(counts, tuple):
         i, c, text = counts
         bad.error = ("counts", i, names[c], text)
@@ -743,7 +745,7 @@ def _decode_chunk(data, offsets, lengths, log_times, S: int, channels) -> _Decod
         bad.error = ("range", 0, n - 1, "")
         return bad
     overrange = ((counts == -32768) | (counts == 32767)).any(axis=2)
-    return _Decoded(heads, overrange, values_at, stored_list)
+    return _Decoded(heads, overrange, values_at, stored)
 
 
 def _recover_counts(mv, values_at, stored, S: int, scale, offset):
@@ -1248,8 +1250,8 @@ def read_mcap(path) -> Recording:
                  else np.zeros((0, C), bool))
     values_at = (np.concatenate([p.values_at for p in parts]) if parts
                  else np.zeros((0, C), np.int64))
-    stored = [(int(base[k]) + i, c, at, ln) for k, p in enumerate(parts)
-              for i, c, at, ln in p.stored]
+    stored = (np.concatenate([p.stored + [base[k], 0, 0, 0] for k, p in enumerate(parts)])
+              if parts else np.zeros((0, 4), np.int64))
     rev_index = heads[:, 0].astype(np.uint32)
     status = heads[:, 3].astype(np.uint16)
 
