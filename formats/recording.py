@@ -145,7 +145,7 @@ class SampleSource:
 
 
 class ArraySource(SampleSource):
-    """Samples already in memory (an MCAP archive, a simulation)."""
+    """Samples already in memory (a simulation, a test)."""
 
     def __init__(self, counts: np.ndarray):
         self._counts = np.ascontiguousarray(counts, dtype=np.int16)
