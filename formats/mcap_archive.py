@@ -61,7 +61,7 @@ from hhcctl.formats.protobuf_wire import (
     unzigzag32,
     zigzag32,
 )
-from hhcctl.formats.recording import DamageReport, Recording, SampleSource, open_recording
+from hhcctl.formats.recording import DamageReport, Recording, SampleSource, open_for_reading, open_recording
 
 __all__ = [
     "write_mcap",
@@ -1184,15 +1184,7 @@ def read_mcap(path) -> Recording:
         not follow the archive's schema.
     """
     path = str(path)
-    try:
-        size = os.path.getsize(path)
-        f = open(path, "rb")
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, not a recording", path) from None
-    except PermissionError:
-        raise InputError("permission denied", path) from None
+    f, size = open_for_reading(path)
     with f:
         if size == 0:
             raise FormatError("empty file", path, fault="empty")

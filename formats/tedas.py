@@ -30,6 +30,7 @@ from hhcctl.formats.recording import (
     DamageReport,
     Recording,
     SampleSource,
+    open_for_reading,
 )
 
 __all__ = [
@@ -359,15 +360,7 @@ def read_tdx(path) -> Recording:
         The spec rejects the file (wrong magic, header CRC, header JSON, required key, S < 8).
     """
     path = str(path)
-    try:
-        size = os.path.getsize(path)
-        f = open(path, "rb")
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, not a recording", path) from None
-    except PermissionError:
-        raise InputError("permission denied", path) from None
+    f, size = open_for_reading(path)
     with f:
         header, data_start = _read_preamble_and_header(f, path, size)
         S = int(header["samples_per_rev"])
