@@ -73,6 +73,8 @@ class Served:
             except Exception:
                 if time.monotonic() > deadline or self.proc.poll() is not None:
                     raise RuntimeError("rig emulator did not start")
+        ps = psutil.Process(self.proc.pid)
+        _STARTED_PIDS.update([ps.pid] + [c.pid for c in ps.children(recursive=True)])
 
     def close(self):
         self.proc.terminate()
@@ -90,9 +92,14 @@ def _cpu_by_pid() -> dict:
     return out
 
 
+#: Processes this benchmark started (emulators and their plant processes), also after
+#: they were re-parented on their way out.
+_STARTED_PIDS: set = set()
+
+
 def _own_pids() -> set:
     me = psutil.Process()
-    return {me.pid} | {c.pid for c in me.children(recursive=True)}
+    return {me.pid} | {c.pid for c in me.children(recursive=True)} | _STARTED_PIDS
 
 
 class MachineLoad:
@@ -226,7 +233,18 @@ def bench_speed(key_path, work, duration_s: float, speeds=(10.0, 1000.0)) -> dic
         plant.run(1)
         n += 1
     bare = n / (time.perf_counter() - t) / 17.5
-    out = {"bare_plant_speedup": bare}
+    # A revolution under a slew ramp: the applied pitch moves every revolution, so the
+    # harmonic-balance steady solution is solved anew each time.
+    c = plant.controls
+    ramp = []
+    for k in range(200):
+        c["offsets_deg"] = [0.2 * np.sin(0.05 * k), 0.1, -0.1 * np.cos(0.03 * k), 0.0]
+        plant.set_controls(c)
+        t = time.perf_counter()
+        plant.run(1)
+        ramp.append(time.perf_counter() - t)
+    out = {"bare_plant_speedup": bare, "bare_plant_ms_per_rev": 1e3 / (bare * 17.5),
+           "bare_plant_ramp_ms_per_rev_p50": float(np.percentile(ramp, 50) * 1e3)}
     load = MachineLoad()
     for speed in speeds:
         rig = Served(key_path, work, speed=speed)

@@ -40,6 +40,7 @@ __all__ = ["PlantHost", "PlantHostError", "DEFAULT_NICE"]
 #: that a CPU-bound neighbour starves the plant's real-time pace.
 DEFAULT_NICE = 2
 _START_TIMEOUT_S = 30.0
+_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 class PlantHostError(RuntimeError):
@@ -69,10 +70,15 @@ class PlantHost:
         except Exception as exc:
             raise PlantHostError(f"plant of type {type(plant).__name__} cannot be pickled: {exc}") from None
         parent, child = socket.socketpair()
+        env = dict(os.environ)
+        for var in _BLAS_THREAD_VARS:
+            # One core for the plant: its matrices are small, and idle BLAS worker
+            # threads spinning on the other core would compete with the serving process.
+            env.setdefault(var, "1")
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "hhcctl.hil.plant_host", str(child.fileno()), str(int(nice))],
-                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, close_fds=True)
+                pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, close_fds=True, env=env)
         except OSError as exc:
             parent.close()
             raise PlantHostError(f"cannot start the plant process: {exc}") from None

@@ -281,7 +281,7 @@ def hhc_form(c: float, s: float, constraint: str) -> float:
     return max(abs(c), abs(s))
 
 
-def _with_dynamic(controls: dict, vec: np.ndarray) -> dict:
+def _with_dynamic(controls: dict, vec) -> dict:
     out = _copy_tree(controls)
     nb = len(controls["offsets_deg"])
     out["offsets_deg"] = [float(v) for v in vec[:nb]]
@@ -629,14 +629,17 @@ class Rig:
             self._active = None
 
     def _slew(self, dt_s: float) -> None:
-        a, t = dynamic_vector(self.applied), dynamic_vector(self.target)
-        d = t - a
-        m = float(np.max(np.abs(d), initial=0.0))
+        # Plain Python on 12 numbers (the same IEEE operations numpy would do): this runs
+        # in the serving thread once per revolution.
+        a, t = _dynamic_list(self.applied), _dynamic_list(self.target)
+        d = [y - x for x, y in zip(a, t)]
+        m = max((abs(v) for v in d), default=0.0)
         if m <= _TOL:
             return
         step = self.limits.slew_deg_per_s * dt_s
         # Along the straight line, so every component arrives at the same time.
-        new = t if m <= step else a + d * (step / m)
+        r = step / m
+        new = t if m <= step else [x + v * r for x, v in zip(a, d)]
         self.applied = _with_dynamic(self.applied, new)
         self._plant_call("set_controls", _copy_tree(self.applied))
 

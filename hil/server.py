@@ -14,6 +14,7 @@ Every accepted and refused datagram is logged on the ``hhcctl.hil.server`` logge
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
@@ -205,6 +206,10 @@ class RigServer:
         duration_s : float, optional
         """
         runner = self._host if self._host is not None else _ThreadRunner(self.rig.plant)
+        # One full collection now moves everything built so far (scenario, model, tables)
+        # into the oldest generation, so that no young-generation collection while
+        # serving has to walk it (the first one otherwise costs ~1.5 ms inside a push).
+        gc.collect()
         start = time.monotonic()
         next_due = start
         end = None if duration_s is None else start + duration_s
