@@ -1,7 +1,8 @@
 """Rig emulator figures: push round trip, stream continuity, plant speed-up.
 
 Runs the emulator as ``hhcctl rig serve`` in its own process on 127.0.0.1 (so that it
-has its own interpreter lock, as a real rig has its own computer), and measures:
+has its own interpreter lock, as a real rig has its own computer; the emulator in turn
+runs its plant in a process of its own, ``docs/protocol.md``), and measures:
 
 1. push round trip (send set-controls, rig validates, applies and logs, ack) over
    1000 pushes, one per ms (below the rig's rate limit), each a new target, so the
