@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import socket
 import time
 
 import numpy as np
@@ -149,7 +147,7 @@ def test_server_runs_the_plant_in_a_process_and_hands_it_back():
     assert plant._rev == 0  # the original stayed behind, untouched
 
 
-def test_thread_mode_still_serves(tmp_path):
+def test_thread_mode_still_serves():
     handle = start_in_thread(None, KEY, plant=FakePlant(), speed=50.0, plant_process=False)
     try:
         with RigClient(handle.address, KEY, timeout_s=5.0) as c:
