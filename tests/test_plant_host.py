@@ -152,7 +152,11 @@ def test_thread_mode_still_serves():
     try:
         with RigClient(handle.address, KEY, timeout_s=5.0) as c:
             c.set_controls("tracking", [0.1, 0.0, 0.0, 0.0], command_id="t1")
-            assert c.status().raw["plant"] == "thread"
+            deadline = time.monotonic() + 10
+            while (st := c.status().raw)["ramping"]:
+                assert time.monotonic() < deadline, st
+                time.sleep(0.02)
+            assert st["plant"] == "thread"
     finally:
         handle.stop()
-    assert handle.rig.plant.set_calls >= 1
+    assert handle.rig.plant.controls["offsets_deg"] == [0.1, 0.0, 0.0, 0.0]  # the plant itself
