@@ -24,11 +24,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
-from hhcctl.formats.tedas import TdxWriter
+from bench_support import C, S, make_recording, peak_rss_mb
 
-S, C = 2048, 16
 TEDAS_RATE = 250 * 2048 * 17.5  # samples/s of a full 250-channel TEDAS stream
 
 BASELINE = r'''
@@ -42,29 +40,6 @@ a = np.fromfile(p, dtype=dt, offset=16 + hl)
 X = np.fft.rfft(a["samples"].astype(np.float64), axis=1)
 print(X.shape)
 '''
-
-PEAK = r'''
-import resource, subprocess, sys
-subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, check=True)
-print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
-'''
-
-
-def make_recording(path: Path, revs: int) -> None:
-    hdr = {"format": "tedas-like", "version": 1, "samples_per_rev": S,
-           "start_utc": "2026-01-01T00:00:00Z", "test_point": "BENCH",
-           "rotor": {"blades": 4, "nominal_hz": 17.5},
-           "channels": [{"name": f"C{i + 1}", "unit": "N", "scale": 0.01, "offset": 0.0,
-                         "kind": "balance"} for i in range(C)], "controls": {}}
-    rng = np.random.default_rng(0)
-    psi = 2 * np.pi * np.arange(S) / S
-    base = np.outer(1000 * np.cos(psi) + 300 * np.sin(4 * psi), np.ones(C)).astype(np.int16)
-    noise = rng.integers(-50, 50, (256, S, C), dtype=np.int16)
-    with TdxWriter(path, hdr) as w:
-        for k in range(0, revs, 256):
-            n = min(256, revs - k)
-            w.write(base[None] + noise[:n])
-
 
 def timed(cmd) -> float:
     t0 = time.perf_counter()
@@ -105,11 +80,9 @@ def main() -> None:
             big = Path(d) / "big.tdx"
             revs = int(args.size_gb * 1e9 // (24 + 2 * S * C + 4))
             make_recording(big, revs)
-            peak_kb = int(subprocess.run(
-                [sys.executable, "-c", PEAK] + hhcctl + ["analyze", str(big), "--json"],
-                capture_output=True, text=True, check=True).stdout.strip())
+            peak_mb, _ = peak_rss_mb(hhcctl + ["analyze", str(big), "--json"])
             out["memory"] = {"recording_GB": big.stat().st_size / 1e9, "revolutions": revs,
-                             "peak_rss_MB": peak_kb / 1024, "goal_MB": 300}
+                             "peak_rss_MB": peak_mb, "goal_MB": 300}
     if args.json:
         print(json.dumps(out, indent=1))
         return

@@ -22,60 +22,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
 
 from hhcctl.formats.mcap_archive import read_mcap, write_mcap
-from hhcctl.formats.tedas import TdxWriter, read_tdx
+from hhcctl.formats.tedas import read_tdx
 
-S, C = 2048, 16
-
-#: Runs argv[1:] as a child process and prints its peak RSS in kB (Linux ru_maxrss).
-PEAK = r'''
-import resource, subprocess, sys
-subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, check=True)
-print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
-'''
+from bench_support import C, S, make_recording, median_time, peak_rss_mb  # noqa: E402
 
 
-def make_recording(path: Path, revs: int) -> None:
-    hdr = {"format": "tedas-like", "version": 1, "samples_per_rev": S,
-           "start_utc": "2026-01-01T00:00:00Z", "test_point": "BENCH",
-           "rotor": {"blades": 4, "nominal_hz": 17.5},
-           "channels": [{"name": f"C{i + 1}", "unit": "N", "scale": 0.01, "offset": 0.0,
-                         "kind": "balance"} for i in range(C)], "controls": {}}
-    rng = np.random.default_rng(0)
-    psi = 2 * np.pi * np.arange(S) / S
-    shape = sum(a * np.cos(n * psi + n) for n, a in ((1, 3000), (2, 500), (4, 1500), (8, 200)))
-    with TdxWriter(path, hdr) as w:
-        for start in range(0, revs, 100):
-            n = min(100, revs - start)
-            x = shape[None, :, None] * (1 + 0.05 * np.arange(C))[None, None, :]
-            x = x + rng.normal(0, 30, (n, S, C))
-            w.write(np.round(x).astype(np.int16))
-
-
-def timed(fn, repeats: int) -> tuple[float, object]:
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
-
-
-def peak_rss_mb(cmd: list[str]) -> tuple[float, float]:
-    """Peak RSS (MB) and wall time (s) of ``cmd`` run as a fresh process."""
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", PEAK] + cmd, capture_output=True, text=True,
-                         check=True).stdout
-    return int(out.strip()) / 1024, time.perf_counter() - t0
+def timed(fn, repeats: int):
+    return median_time(fn, repeats, warmup=False)
 
 
 def memory(tmp: Path, size_gb: float) -> None:

@@ -15,7 +15,6 @@ Median of --repeats, after one warm-up (matplotlib's import and font cache). Usa
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
@@ -25,18 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from workfolder_fakes import make_workfolder  # noqa: E402
 
+from bench_support import median_time  # noqa: E402
 from hhcctl.plots import draw_all  # noqa: E402
 from hhcctl.report import write_report  # noqa: E402
 
 
 def timed(fn, repeats: int):
-    fn()
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+    return median_time(fn, repeats)
 
 
 def empty_figures(out: Path) -> None:

@@ -71,8 +71,8 @@ def serve_cmd(scenario, key_path, bind, port, limits_path, export_dir, speed, se
     logger = logging.getLogger("hhcctl.hil.server")
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
-    # A short interpreter switch interval: the serving thread gets the GIL back from the
-    # plant thread within 0.2 ms when a datagram arrives (the default is 5 ms).
+    # A short interpreter switch interval: only matters when the plant runs in a thread (a
+    # plant that cannot be pickled); normally it runs in its own process (hil/plant_host.py).
     sys.setswitchinterval(2e-4)
     rig = make_rig(scenario, key_path, limits=limits_path, export_dir=export_dir, seed=seed)
     server = RigServer(rig, bind=bind, port=port, speed=speed)

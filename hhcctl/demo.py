@@ -23,7 +23,7 @@ DEMOS = {
     "tracking": {
         "scenario": "paper-hover-tracking", "mode": "tracking", "limit": 0.3,
         "ident_points": 10, "steps": 3, "signals": ["Z1", "Z2", "Z3", "Z4"], "harmonic": 1,
-        "hub": False, "thrust_compensation": True, "thrust": "hold", "revs": 32,
+        "hub": False, "thrust_compensation": True, "thrust": "hold", "revs": 64,
         "goal_pct": 94.2, "thrust_tol_pct": 1.0, "goal_signal": "mean",
     },
     "hhc": {
