@@ -39,11 +39,13 @@ def _printer(kind, text, **_):
 @click.option("--solver", help="Controller backend (hhcctl solve --list-solvers).")
 @click.option("--update-t", "update_t", is_flag=True, help="Re-identify T with every step's point.")
 @click.option("--seed", type=int, help="Seed of the identification schedule.")
+@click.option("--floor-z", type=click.FloatRange(min=0), default=2.0, show_default=True,
+              help="Stop once the loads are within Z x the noise identification saw (0: never).")
 @click.option("--resume", "resume", type=click.Path(file_okay=False, exists=True),
               help="Continue the run journaled in this work folder.")
 def loop_cmd(rig, key, mode, limit, ident_points, steps, target, workdir, auto_approve, operator,
              signals, harmonic, revs, thrust, thrust_compensation, constraint, solver, update_t,
-             seed, resume):
+             seed, floor_z, resume):
     """Run the paper's sequence against a rig: baseline, identification, controller steps.
 
     Each proposal is shown and asked for (semi-closed loop) unless --auto-approve.
@@ -69,7 +71,8 @@ def loop_cmd(rig, key, mode, limit, ident_points, steps, target, workdir, auto_a
             steps=steps, target_pct=target, auto_approve=auto_approve, operator=operator,
             signals=[s.strip() for s in signals.split(",")] if signals else None,
             harmonic=harmonic, revs=revs, thrust=thrust, thrust_compensation=thrust_compensation,
-            constraint=constraint, solver=solver, update_tmatrix=update_t, seed=seed)
+            constraint=constraint, solver=solver, update_tmatrix=update_t, seed=seed,
+            floor_z=floor_z or None)
         if auto_approve:
             click.echo("closed loop: every proposal will be applied without asking (--auto-approve)")
     confirm = None if auto_approve else (lambda text: click.confirm("Apply to rig?", default=False))

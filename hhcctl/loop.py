@@ -27,7 +27,6 @@ The library never prints: progress goes to the ``on_event`` callback, approval t
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import time
 from dataclasses import asdict, dataclass, field
@@ -96,6 +95,10 @@ class LoopSettings:
         The emulated scenario's name (informational).
     rig_timeout_s : float
         Total time one request to the rig may take, retries included, s.
+    floor_z : float, optional
+        Stop at the noise floor: once the controlled coefficients are within this many
+        times the recording-to-recording noise that identification measured (RMS over
+        the rows of F / sigma), a further step can only chase noise. None or 0 disables.
     """
 
     rig: str
@@ -123,6 +126,7 @@ class LoopSettings:
     seed: int | None = None
     scenario: str | None = None
     rig_timeout_s: float = 10.0
+    floor_z: float | None = 2.0
 
     def resolved(self) -> "LoopSettings":
         """A copy with the mode-dependent defaults filled in and checked."""
@@ -558,6 +562,15 @@ def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, Ri
                 run.log("identified", tmatrix="T.json", update_after_step=k)
             except RefusedError as exc:
                 run.on_event("identified", f"T not updated after step {k}: {exc}")
+        z = _floor_z(wd / "T.json", wd / e["path"]) if s.floor_z else float("inf")
+        if s.floor_z and z <= s.floor_z and k < s.steps:
+            controls = run.client.status().controls
+            msg = (f"at the noise floor after step {k}: the loads are {z:.2f}x the "
+                   f"recording-to-recording noise (stop below {s.floor_z:g}x); a further step "
+                   "would only chase noise")
+            run.log("stop", reason="target", message=msg, rig_controls=controls, floor_z=z)
+            run.on_event("stop", msg)
+            return _result(run, "target", msg, controls)
         if s.target_pct is not None and out.reduction_pct >= s.target_pct:
             controls = run.client.status().controls
             msg = f"target {s.target_pct:g} % reached after step {k} ({out.reduction_pct:.1f} %)"
@@ -569,6 +582,31 @@ def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, Ri
     run.log("stop", reason="steps", message=msg, rig_controls=controls)
     run.on_event("stop", msg)
     return _result(run, "steps", msg, controls)
+
+
+def _floor_z(tpath: Path, recording: Path) -> float:
+    """RMS over T's rows of F / sigma: the loads in units of the noise identification saw.
+
+    sigma per row is the larger of the identification's residual standard deviation
+    (recording-to-recording scatter about the fitted model, recirculation included) and
+    the measured standard error of the coefficients.
+    """
+    from hhcctl.pipelines.analysis import analyze
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    tm = TMatrix.read(tpath)
+    rows = [r for r in tm.rows if not r.endswith(".0")]
+    if tm.noise_var is None or not rows:
+        return float("inf")
+    idx = [tm.rows.index(r) for r in rows]
+    sigma = np.sqrt(np.asarray(tm.noise_var, float)[idx])
+    floor = tm.quality.get("noise_floor", {})
+    sigma = np.maximum(sigma, [float(floor.get(r, 0.0)) for r in rows])
+    if not np.all(sigma > 0):
+        return float("inf")
+    F = analyze(recording, harmonics=tuple(tm.harmonics), signals=list(tm.signals),
+                interference=False).vector(rows)
+    return float(np.sqrt(np.mean((F / sigma) ** 2)))
 
 
 def _outcome(run: _Run, k: int, e: dict, baseline: dict, ppath: Path) -> StepOutcome:

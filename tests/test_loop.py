@@ -17,7 +17,7 @@ from hhcctl.loop import LoopSettings, run_loop
 def _settings(rig, key, wd, **kw):
     base = dict(rig=rig.rig_address, key=str(key), mode="tracking", limit=0.3, workdir=str(wd),
                 ident_points=6, steps=2, revs=16, thrust_compensation=True, seed=3,
-                scenario="paper-hover-tracking")
+                scenario="paper-hover-tracking", floor_z=None)
     base.update(kw)
     return LoopSettings(**base)
 
@@ -41,12 +41,17 @@ def test_demo_reaches_the_papers_reduction(tmp_path):
     assert "REACHED" in r.output and "NOT REACHED" not in r.output
     wd = tmp_path / "demo"
     for name in ("T.json", "journal.jsonl", "push-journal.jsonl", "run.json", "schedule.json",
-                 "proposals/step-01.json", "proposals/step-03.json",
-                 "recordings/000-baseline.tdx", "recordings/step-03.tdx"):
+                 "proposals/step-01.json", "recordings/000-baseline.tdx",
+                 "recordings/step-01.tdx"):
         assert (wd / name).exists(), name
-    results = [e for e in read_journal(wd / "journal.jsonl") if e["event"] == "step_result"]
-    assert len(results) == 3
+    ev = read_journal(wd / "journal.jsonl")
+    results = [e for e in ev if e["event"] == "step_result"]
+    assert 1 <= len(results) <= 3
     assert results[-1]["reduction_pct"] >= 94.2
+    stop = ev[-1]
+    assert stop["event"] == "stop" and stop["reason"] in ("steps", "target")
+    if len(results) < 3:  # stopped early: only because the loads reached the noise floor
+        assert stop["floor_z"] <= 2.0 and "noise floor" in stop["message"]
     assert "paper T3" in r.output and "Z4" in r.output  # the paper's tables beside ours
 
 
@@ -124,3 +129,16 @@ def test_loop_cli_errors_are_one_line(tmp_path):
     r = CliRunner().invoke(cli, ["loop", "--mode", "tracking"])
     assert r.exit_code == 2 and "needs --rig, --key, --limit" in r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+def test_stops_at_the_noise_floor(rig, tmp_path):
+    handle, key = rig
+    # a generous threshold: the first step's loads count as "at the floor"
+    res = run_loop(_settings(handle, key, tmp_path / "w", auto_approve=True, steps=3,
+                             floor_z=1e6))
+    assert res.stop_reason == "target" and len(res.steps) == 1
+    assert "noise floor after step 1" in res.message
+    # a threshold nothing reaches: every step runs
+    res = run_loop(_settings(handle, key, tmp_path / "v", auto_approve=True, steps=2,
+                             floor_z=1e-9))
+    assert res.stop_reason == "steps" and len(res.steps) == 2
