@@ -120,7 +120,7 @@ def main() -> None:
                     "mean_amp_per_step": amps, "baseline_mean_amp": loop.baseline_mean_amp,
                     "thrust_change_pct": res.thrust_change_pct,
                     "thrust_change_N": loop.steps[-1].thrust_change_N if loop.steps else None,
-                    "steps_to_floor": to_floor,
+                    "steps_to_floor": to_floor, "stop": f"{loop.stop_reason}: {loop.message}",
                     "final_offsets_or_hhc_deg": loop.steps[-1].gamma_deg if loop.steps else None,
                 })
             out[kind] = {"scenario": cfg["scenario"], "goal_pct": cfg["goal_pct"],
@@ -139,6 +139,7 @@ def main() -> None:
                   f"{r['goal_reduction_pct']:.1f} %; mean reduction per step [{steps}] %; thrust "
                   f"{r['thrust_change_pct']:+.2f} %; steps to 1.2x floor: {r['steps_to_floor']}; "
                   f"{r['wall_s']:.1f} s (goal < 120 s)")
+            print(f"    stopped: {r['stop']}")
 
 
 if __name__ == "__main__":
