@@ -20,9 +20,11 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+from hhcctl.atomic_files import file_sha256
 from hhcctl.errors import FormatError, InputError, RefusedError
 from hhcctl.hil import protocol as P
 from hhcctl.hil.rig import HHC_HARMONICS, LIMIT_TOL_DEG, hhc_form
+from hhcctl.pipelines.proposal import canonical_sha256
 
 __all__ = [
     "RigRefused",
@@ -436,19 +438,6 @@ class Proposal:
     tmatrix_check: str = "not referenced"
 
 
-def _canonical_sha256(doc: dict) -> str:
-    body = {k: v for k, v in doc.items() if k != "integrity"}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-
-
-def _file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _numbers(value, what: str, path: str) -> list[float]:
     if not isinstance(value, list) or not value:
         raise FormatError(f"{what} must be a non-empty list of numbers", path, fault=what)
@@ -496,7 +485,7 @@ def _check_referenced_file(doc: dict, key: str, base: str, path: str) -> str:
     candidates = [ref["path"]] if os.path.isabs(ref["path"]) else [os.path.join(base, ref["path"]), ref["path"]]
     for cand in candidates:
         if os.path.isfile(cand):
-            if not isinstance(want, str) or _file_sha256(cand) != want.lower():
+            if not isinstance(want, str) or file_sha256(cand) != want.lower():
                 raise RefusedError(f"{key} file {cand} does not match the sha256 the proposal was made "
                                    "with", path)
             return "verified"
@@ -533,7 +522,7 @@ def load_proposal(path) -> Proposal:
     integ = doc.get("integrity")
     if not isinstance(integ, dict) or not isinstance(integ.get("sha256"), str):
         raise FormatError("integrity.sha256 missing", path, fault="integrity")
-    sha = _canonical_sha256(doc)
+    sha = canonical_sha256(doc)
     if not secrets.compare_digest(sha, integ["sha256"].lower()):
         raise RefusedError("integrity check failed: the proposal was changed after it was made", path)
     mode = doc.get("mode")

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import base64
 import copy
-import hashlib
 import math
 import os
 import re
@@ -29,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from hhcctl.atomic_files import file_sha256
 from hhcctl.errors import InputError
 from hhcctl.hil import protocol as P
 
@@ -773,13 +773,10 @@ class Rig:
         path = os.path.join(self.export_dir, name)
         write_tdx(path, header, cat["counts"].astype(np.int16, copy=False), rev_index=cat["rev_index"],
                   t_pulse_ns=cat["t_pulse_ns"], period_ns=cat["period_ns"], status=cat["status"])
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        digest = file_sha256(path)
         size = os.path.getsize(path)
-        self._files[name] = (path, size, h.hexdigest())
-        return {"name": name, "sha256": h.hexdigest(), "size": size,
+        self._files[name] = (path, size, digest)
+        return {"name": name, "sha256": digest, "size": size,
                 "revolutions": int(cat["counts"].shape[0]), "settled": rec.settled}
 
     # ------------------------------------------------------------------ report
