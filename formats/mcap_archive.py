@@ -61,7 +61,8 @@ from hhcctl.formats.protobuf_wire import (
     unzigzag32,
     zigzag32,
 )
-from hhcctl.formats.recording import DamageReport, Recording, SampleSource, open_for_reading, open_recording
+from hhcctl.formats.file_access import open_for_reading, release_pages
+from hhcctl.formats.recording import DamageReport, Recording, SampleSource, open_recording
 
 __all__ = [
     "write_mcap",
@@ -564,24 +565,6 @@ _RELEASE_BYTES = 32 << 20
 _MESSAGE_DATA = _REC_HEAD.size + 22
 
 
-def _drop_pages(mm, start: int, stop: int) -> None:
-    """Drop the whole pages of ``mm[start:stop]`` from this process's resident set.
-
-    The file stays in the page cache; the mapping only stops counting it, so a walk over
-    an archive of any size keeps a resident set of one window.
-    """
-    if not hasattr(mm, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
-        return
-    page = mmap.PAGESIZE
-    a = -(-start // page) * page
-    b = (stop // page) * page
-    if b > a:
-        try:
-            mm.madvise(mmap.MADV_DONTNEED, a, b - a)
-        except (OSError, ValueError):  # pragma: no cover - platform dependent
-            pass
-
-
 def _crc_range(mm, start: int, stop: int, crc: int = 0) -> int:
     """CRC-32 of ``mm[start:stop]`` (continuing ``crc``), window by window, pages dropped."""
     mv = memoryview(mm)
@@ -589,7 +572,7 @@ def _crc_range(mm, start: int, stop: int, crc: int = 0) -> int:
         for a in range(start, stop, _RELEASE_BYTES):
             b = min(stop, a + _RELEASE_BYTES)
             crc = zlib.crc32(mv[a:b], crc)
-            _drop_pages(mm, a, b)
+            release_pages(mm, a, b)
     finally:
         mv.release()
     return crc

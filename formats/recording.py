@@ -9,7 +9,6 @@ open file handles), so analysis can be mapped over a cluster unchanged.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -25,7 +24,6 @@ __all__ = [
     "SampleSource",
     "ArraySource",
     "open_recording",
-    "open_for_reading",
     "STATUS_OVERRANGE",
     "STATUS_PULSE_INTERPOLATED",
     "STATUS_SPEED_TOLERANCE",
@@ -320,26 +318,6 @@ class Recording:
         for start in range(0, len(pos), max(1, int(revs_per_chunk))):
             p = pos[start:start + revs_per_chunk]
             yield p, self.source.read(p)
-
-
-def open_for_reading(path) -> tuple[object, int]:
-    """Open a recording file for binary reading; ``(file, size)``.
-
-    Raises
-    ------
-    InputError
-        No such file, a directory, or no permission — one line naming the file.
-    """
-    path = str(path)
-    try:
-        size = os.path.getsize(path)
-        return open(path, "rb"), size
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, not a recording", path) from None
-    except PermissionError:
-        raise InputError("permission denied", path) from None
 
 
 def open_recording(path) -> Recording:

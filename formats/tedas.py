@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from hhcctl.errors import FormatError, InputError
+from hhcctl.formats.file_access import open_for_reading, release_pages
 from hhcctl.formats.recording import (
     STATUS_OVERRANGE,
     Channel,
     DamageReport,
     Recording,
     SampleSource,
-    open_for_reading,
 )
 
 __all__ = [
@@ -256,20 +256,6 @@ def _crc_ok(mm, offsets: np.ndarray, block_size: int, stored: np.ndarray) -> np.
     return crcs == stored
 
 
-def _release(mm, start: int, stop: int) -> None:
-    """Drop scanned pages from this process's resident set."""
-    if not hasattr(mm, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
-        return
-    page = mmap.PAGESIZE
-    a = (start // page) * page
-    b = (stop // page) * page
-    if b > a:
-        try:
-            mm.madvise(mmap.MADV_DONTNEED, a, b - a)
-        except (OSError, ValueError):  # pragma: no cover - platform dependent
-            pass
-
-
 class _Scan:
     """Result of scanning the block area."""
 
@@ -305,7 +291,7 @@ def _scan_blocks(mm, size: int, start: int, S: int, C: int, report: DamageReport
             scan.overrange.append(((smp == -32768) | (smp == 32767)).any(axis=1))
             n_intact += n_good
         del view
-        _release(mm, pos, pos + n_good * B)
+        release_pages(mm, pos, pos + n_good * B)
         pos += n_good * B
         if n_good == n:
             continue
@@ -329,7 +315,7 @@ def _scan_blocks(mm, size: int, start: int, S: int, C: int, report: DamageReport
             report.lost_bytes += stop - bad_start
             scan.damage_sites.append(n_intact)
             scan.damage_revs_floor.append(max(damaged, 1))
-            _release(mm, bad_start, stop)
+            release_pages(mm, bad_start, stop)
         pos = stop
         if resumed is None:
             break
