@@ -383,11 +383,6 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     RefusedError
         Identification refused (e.g. insufficient excitation); the rig is left as it is.
     """
-    from hhcctl.hil.client import RigRefused, RigTimeout, push
-    from hhcctl.pipelines.excitation import make_schedule
-    from hhcctl.pipelines.identification import identify
-    from hhcctl.pipelines.proposal import propose
-
     wd = Path(settings.workdir)
     run_file = wd / RUN_FILE
     if resume:
@@ -416,13 +411,18 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
         _write_json(run_file, doc)
     run = _Run(s, on_event, confirm)
     try:
-        return _drive(run, run_id, resume, push, make_schedule, identify, propose,
-                      RigRefused, RigTimeout)
+        return _drive(run, run_id, resume)
     finally:
         run.client.close()
 
 
-def _drive(run: _Run, run_id, resume, push, make_schedule, identify, propose, RigRefused, RigTimeout):
+def _drive(run: _Run, run_id: str, resume: bool) -> LoopResult:
+    # Imported here, not at module level: `hhcctl --help` must not pay for the controller.
+    from hhcctl.hil.client import RigRefused, RigTimeout, push
+    from hhcctl.pipelines.excitation import make_schedule
+    from hhcctl.pipelines.identification import identify
+    from hhcctl.pipelines.proposal import propose
+
     s, wd = run.s, run.wd
     if resume:
         run.load()
