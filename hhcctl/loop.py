@@ -296,14 +296,19 @@ class _Run:
 
     # -- rig ----------------------------------------------------------------------------
     def wait_settled(self) -> None:
-        """Rig settled and at least min_settle_s of rotor time after the change."""
+        """Rig settled and at least min_settle_s of rotor time after the change.
+
+        Rotor time is the rig's own plant clock (``plant_time_s``), so the wait means the
+        same at any emulator speed; a rig that does not report it is waited for in wall time.
+        """
+        def rotor_time(st):  # a rig that does not report its clock: wall time
+            return float(st["plant_time_s"]) if "plant_time_s" in st else time.monotonic()
+
         st = self.client.status().raw
-        nominal_hz = 17.5
-        need = int(np.ceil(self.s.min_settle_s * nominal_hz))
-        start = int(st.get("revolutions", 0))
+        start = rotor_time(st)
         t_end = time.monotonic() + 120.0
         while True:
-            if st.get("settled", True) and int(st.get("revolutions", 0)) - start >= need:
+            if st.get("settled", True) and rotor_time(st) - start >= self.s.min_settle_s:
                 return
             if time.monotonic() > t_end:
                 raise RefusedError("the rig did not settle within 120 s after the control change")
