@@ -2,7 +2,7 @@
 
 Tracking (default): the ``paper-hover-tracking`` scenario (Bo105 model rotor in hover
 at 1500 N), offsets limited to 0.3 deg, 10 random identification points, three
-controller steps with thrust compensation and automatic approval — the paper's second
+controller steps at most (fewer once the loads sit at the noise floor) with thrust compensation and automatic approval — the paper's second
 in-flight tracking test (94.2 % reduction of the 1/rev Z forces after three steps, thrust
 within 1 %).
 
