@@ -23,7 +23,6 @@ What it does, in order:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl.errors import FormatError
+from hhcctl.errors import FormatError, InputError
 from hhcctl.pipelines.excitation import controls_fragment
 from hhcctl.pipelines.tmatrix import write_json_atomic
 

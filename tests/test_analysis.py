@@ -149,7 +149,6 @@ def test_hub_loads_through_calibration(tmp_path):
     p = make(tmp_path, x, names=names, balance=bal)
     res = analyze(p, harmonics=[0, 1], hub=True, signals=["Z1"], interference=False)
     assert res.signals == ["Z1", "Fx", "Fy", "Fz", "Mx", "My"]
-    tc = np.array([res.stats(n, 1).c for n in names]) if False else None
     full = analyze(p, harmonics=[0, 1], interference=False)
     tr_c = np.array([full.stats(n, 1).c for n in names])
     tr_0 = np.array([full.stats(n, 0).c for n in names])

@@ -1,6 +1,5 @@
 """The semi-closed loop end to end on the emulated rig: demo, refusal, resume, faults."""
 
-import json
 from pathlib import Path
 
 import pytest

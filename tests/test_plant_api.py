@@ -14,7 +14,7 @@ from hhcctl.hil.scenarios import load_scenario, scenario_names
 from hhcctl.hil.simulate import simulate
 from hhcctl.pipelines.analysis import analyze
 
-from plant_helpers import Z_LABELS, dft, physical, variant, z_amplitudes, z_vector
+from plant_helpers import Z_LABELS, dft, physical, z_amplitudes, z_vector
 
 
 def test_scenarios_listed_and_unknown_name_names_them():
