@@ -221,6 +221,11 @@ class ControlSpec:
         the unobservable directions of T under the rank rule
         (:meth:`hhcctl.pipelines.tmatrix.TMatrix.observability`). What the thrust
         equality already fixes is taken out of them.
+    weight_T : ndarray, shape (m, n), optional
+        The T whose ``trace(T^T W_F T) / n`` sets the weight scale s (default ``T``): the
+        untruncated T when ``T`` is its rank-rule truncation, so that the control weights
+        do not vanish with the directions the rank rule drops (a truncated T of rank 0
+        would give s = 0).
     """
 
     mode: str
@@ -238,6 +243,7 @@ class ControlSpec:
     w_dgamma: object = 1.0e-4
     weights_relative: bool = True
     thrust_compensation: bool = False
+    weight_T: np.ndarray | None = None
 
     @classmethod
     def from_defaults(cls, mode, labels, rows, T, delta, values=None, **overrides):
@@ -383,7 +389,10 @@ class Controller:
         wF = _diag(wF, m, "w_F")
         M1 = T.T * wF                                         # T^T W_F, (n, m)
         TWT = M1 @ T
-        scale = float(np.trace(TWT)) / n if s.weights_relative else 1.0
+        Tw = T if s.weight_T is None else np.asarray(s.weight_T, dtype=float)
+        if Tw.shape != T.shape or not np.all(np.isfinite(Tw)):
+            raise InputError(f"weight_T must be a finite {m} x {n} matrix")
+        scale = float(np.sum(wF[:, None] * Tw * Tw)) / n if s.weights_relative else 1.0
         scale = scale if scale > 0 else 1.0
         self.weight_scale = scale
         Wg = _diag(s.w_gamma, n, "w_gamma") * scale

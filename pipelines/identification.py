@@ -477,7 +477,7 @@ def identify(files, mode: str, signals=None, harmonics=(1,), hub: bool = False, 
         params.update(forgetting=forgetting, p0=p0, form=rls_form, order="start_utc, t_pulse")
     else:
         params.update(weighted=bool(weighted), intercept=True)
-    return TMatrix(
+    tm = TMatrix(
         mode=mode, rows=rows, columns=all_cols, populated=[True] * n + [False] * pad,
         T=Tfull, F0=F0, std_error=sefull, P=P, noise_var=noise_var, P_aug=P_aug, sse=sse,
         weight=weight, units={"rows": {r: unit_of(r) for r in rows}, "columns": "deg",
@@ -491,6 +491,11 @@ def identify(files, mode: str, signals=None, harmonics=(1,), hub: bool = False, 
         quality=quality,
         created_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
         .replace("+00:00", "Z"))
+    # the rank T resolves as identified: a later T (updated, or read back) that resolves
+    # fewer directions is refused by the controller (proposal.check_resolves)
+    obs = tm.observability()
+    tm.quality["rank"] = {"effective_rank": int(obs.rank), "snr_min": float(obs.snr_min)}
+    return tm
 
 
 def update_with_points(prior: TMatrix, gamma, F, inputs=(), *, forgetting: float | None = None,

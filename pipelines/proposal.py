@@ -44,7 +44,7 @@ from hhcctl.controls import (CONSTRAINTS, MODES, ControlLimits, control_labels,
 from hhcctl.errors import FormatError, InputError, RefusedError
 
 __all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256", "canonical_tag", "signing_key",
-           "propose"]
+           "propose", "check_resolves"]
 
 FORMAT = "hhcctl-proposal"
 VERSION = 2
@@ -419,6 +419,44 @@ def _check_referenced(ref: dict, key: str, base: Path, path: str, *, required: b
     return "verified"
 
 
+def check_resolves(tm, obs) -> None:
+    """Refuse a step from a T that resolves nothing, or less than it did when identified.
+
+    A rank-0 T (every direction below the rank rule's noise) truncates to round-off: its
+    "optimum" is a corner of the limits chosen by noise. A T whose effective rank fell
+    below the rank it had when it was identified (``quality.rank``, recorded by
+    :func:`hhcctl.pipelines.identification.identify`) has lost a direction to its own
+    uncertainty: a step along what remains would be solved from a model that no longer
+    describes what it did. Both are refusals, not steps.
+
+    Parameters
+    ----------
+    tm : TMatrix
+    obs : Observability
+        The rank rule at the threshold the proposal uses.
+
+    Raises
+    ------
+    RefusedError
+    """
+    from hhcctl.pipelines.tmatrix import RANK_SNR
+
+    n = len(obs.labels)
+    if obs.rank == 0:
+        raise RefusedError(f"T resolves none of its {n} control directions above its noise "
+                           f"(largest gain {obs.singular_values[0]:.3g} against noise "
+                           f"{obs.noise[0]:.3g}, rank rule {obs.snr_min:g}x): no step from it; "
+                           "identify again", tm.path)
+    ident = (tm.quality or {}).get("rank") or {}
+    want, snr = ident.get("effective_rank"), ident.get("snr_min", RANK_SNR)
+    if isinstance(want, int) and isinstance(snr, (int, float)) and snr > 0:
+        now = obs.rank if float(snr) == obs.snr_min else tm.observability(float(snr)).rank
+        if now < want:
+            raise RefusedError(f"T resolves {now} of {n} control directions, below the {want} "
+                               f"it resolved when identified: its uncertainty grew past the "
+                               "gain of a direction; no step from it; identify again", tm.path)
+
+
 def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
             thrust_compensation: bool | None = None, constraint: str | None = None,
             form: str | None = None, max_step: float | None = None,
@@ -498,10 +536,12 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
     comp = get("thrust_compensation", thrust_compensation)
     obs = tm.observability(float(_defaults.check_setting("controller.rank_snr",
                                                          get("rank_snr", rank_snr))))
+    check_resolves(tm, obs)
     spec = ControlSpec.from_defaults(
         tm.mode, labels, tm.rows, obs.truncate(tm.active), limit, defaults, thrust=thrust,
         constraint=constraint, form=form, max_step=max_step, min_adjust=min_adjust,
-        w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp)
+        w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp,
+        weight_T=tm.active)
     if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
         # HHC harmonics leave the mean thrust alone to first order; nothing to hold
         spec.thrust = "free"

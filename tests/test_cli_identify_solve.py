@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from hhcctl.cli import cli
 from hhcctl.pipelines.excitation import make_schedule
 from hhcctl.pipelines.proposal import Proposal, canonical_sha256
+from hhcctl.pipelines.tmatrix import TMatrix
 from hhcctl.atomic_files import file_sha256
 from synthetic_plant import tracking_plant, write_recording, write_schedule
 
@@ -242,3 +243,37 @@ def test_excite_writes_a_schedule(tmp_path):
     r = _run("excite", "--mode", "hhc", "--limit", "0.2", "--points", "3", "--zero-sum",
              "-o", tmp_path / "s2.json")
     assert r.exit_code == 2 and "zero-sum" in r.output
+
+
+def test_solve_refuses_a_t_that_resolves_nothing_or_less_than_when_identified(work, tmp_path):
+    """Issue 20: a T whose noise swamps every direction truncates to round-off, and its
+    "optimum" was a full-limit corner signed with exit 0. It is a one-line refusal now."""
+    d, paths, base, T, F0 = work
+    doc = json.loads((d / "T.json").read_text())
+    assert doc["quality"]["rank"]["effective_rank"] == 4        # this plant resolves all 4
+    s = np.linalg.svd(np.array(doc["T"], float)[:, :4], compute_uv=False)
+    P = np.array(doc["covariance"]["P"], float)
+    nv_sum = sum(doc["covariance"]["noise_var"])
+    # noise along every direction: sqrt(v^T P v * sum(nv)); scale noise_var so that even
+    # the largest gain is below 3x the noise along the least certain direction
+    scale = (s[0] / 3.0) ** 2 / (np.linalg.eigvalsh(P)[0] * nv_sum) * 4.0
+    doc["covariance"]["noise_var"] = [v * scale for v in doc["covariance"]["noise_var"]]
+    (tmp_path / "T0.json").write_text(json.dumps(doc))
+    r = _run("solve", "--tmatrix", tmp_path / "T0.json", base, "--limit", "0.3",
+             "-o", tmp_path / "p.json")
+    assert r.exit_code == 1, r.output
+    assert "resolves none of its 4 control directions" in r.output
+    assert r.output.count("\n") == 1 and "Traceback" not in r.output
+    assert not (tmp_path / "p.json").exists()
+    # a rank that fell below the identified one (noise grown by less): also refused
+    doc = json.loads((d / "T.json").read_text())
+    snr = TMatrix.read(d / "T.json").observability().snr
+    assert snr[0] / snr[-1] > 2.0                      # room between the two thresholds
+    # the weakest direction at 1.5x its noise, the strongest still above 3x
+    doc["covariance"]["noise_var"] = [v * (snr[-1] / 1.5) ** 2
+                                      for v in doc["covariance"]["noise_var"]]
+    (tmp_path / "T1.json").write_text(json.dumps(doc))
+    r = _run("solve", "--tmatrix", tmp_path / "T1.json", base, "--limit", "0.3",
+             "-o", tmp_path / "p.json")
+    assert r.exit_code == 1 and "below the 4 it resolved when identified" in r.output, r.output
+    assert r.output.count("\n") == 1
