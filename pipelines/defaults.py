@@ -41,6 +41,11 @@ DEFAULTS: dict[str, object] = {
     # each older point weighs alpha times the next one, so the prior's points fade as the
     # rotor's response drifts away from them (docs/tmatrix.md, "Updating T")
     "identification.prior_forgetting": 0.8,
+    # the update's P stays within this many times the identification's trace(P) (bounded
+    # trace: forgetting with uninformative steps cannot erode T's rank), and is reset up
+    # to it when an increment's chi-square per row exceeds update_reset
+    "identification.update_trace_ratio": 10.0,
+    "identification.update_reset": 4.0,
     # -- controller ---------------------------------------------------------------
     # Weights are relative: W_F = w_F * I (per row, 1/unit^2), and W_gamma, W_dgamma are
     # w_gamma * s * I and w_dgamma * s * I with s = trace(T^T W_F T) / n, so the defaults
@@ -72,6 +77,8 @@ RANGES: dict[str, tuple[float, float, bool]] = {
     "identification.outlier_threshold": (0.0, 1e6, True),
     "identification.rank_tol": (0.0, 1.0, True),
     "identification.prior_forgetting": (0.0, 1.0, True),
+    "identification.update_trace_ratio": (1.0, 1e6, False),
+    "identification.update_reset": (0.0, 1e12, True),
     "controller.rank_snr": (0.0, 1e3, False),
     "controller.w_F": (0.0, 1e12, False),
     "controller.w_gamma": (0.0, 1e12, False),

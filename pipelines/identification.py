@@ -29,11 +29,14 @@ from hhcctl.errors import InputError, RefusedError
 from hhcctl.pipelines import defaults as _defaults
 from hhcctl.atomic_files import file_sha256
 from hhcctl.controls import control_labels, gamma_from_controls
+from hhcctl.pipelines.proposal import Proposal
+from hhcctl.pipelines.response_correction import fit_phase_gain, rotate_rows
+from hhcctl.pipelines.rls import rls_increment
 from hhcctl.pipelines.tmatrix import TMatrix
 
-__all__ = ["identify", "identify_points", "update_tmatrix", "update_with_points",
-           "update_on_step", "StepUpdate", "row_labels", "default_signals",
-           "check_excitation", "explain_unsteady", "IdentificationPoint"]
+__all__ = ["identify", "identify_points", "update_tmatrix", "update_from_point", "StepUpdate", "noise_variance",
+           "point_record", "row_labels", "default_signals", "check_excitation",
+           "explain_unsteady", "IdentificationPoint"]
 
 
 def row_labels(signals, harmonics) -> list[str]:
@@ -495,95 +498,273 @@ def identify(files, mode: str, signals=None, harmonics=(1,), hub: bool = False, 
     # fewer directions is refused by the controller (proposal.check_resolves)
     obs = tm.observability()
     tm.quality["rank"] = {"effective_rank": int(obs.rank), "snr_min": float(obs.snr_min)}
+    if P is not None and np.all(np.isfinite(P)):
+        tm.trace_bound = float(np.trace(P)) * float(
+            _defaults.get(defaults, "identification.update_trace_ratio"))
+    # what the next update differences against: the newest point used
+    last = max((used[j] for j in kept), key=_time_order)
+    tm.last_point = point_record(last.file, last.sha256, last.start_utc, last.gamma, last.F)
     return tm
 
 
-def update_with_points(prior: TMatrix, gamma, F, inputs=(), *, forgetting: float | None = None,
-                       rls_form: str | None = None, defaults: dict | None = None) -> TMatrix:
-    """Continue RLS (Eq. (2)) from a prior T with new points, in memory.
+def point_record(path, sha256, start_utc, gamma, F) -> dict:
+    """A point as a T file stores it (``last_point``, an update's ``base``/``point``)."""
+    return {"path": None if path is None else str(path), "sha256": sha256,
+            "start_utc": None if start_utc is None else str(start_utc),
+            "gamma_deg": [float(v) for v in np.asarray(gamma, float)],
+            "F": [float(v) for v in np.asarray(F, float)]}
+
+
+@dataclass
+class StepUpdate:
+    """What one update of T from a new point did (:func:`update_from_point`).
+
+    Attributes
+    ----------
+    tmatrix : TMatrix
+        The updated T (its ``last_point`` is the new point).
+    kind : {"step", "anchor"}
+        ``anchor``: no increment to learn from (no base point, the same recording, or no
+        control change): F0 re-anchored through the point, T and P unchanged.
+    correction : dict or None
+        ``{"phase_deg", "gain", "residual_ratio"}`` of the structured correction applied,
+        None when the predicted change was too small against the noise to fit it or the
+        fit explained too little of it.
+    chi2 : float or None
+        The increment's normalised innovation against the corrected T (about m when it
+        describes the rotor).
+    inflation : float
+        The covariance reset factor (1: none).
+    explained : float or None
+        ``|dF - T_new dgamma| / |dF|`` after the update.
+    record : dict
+        The entry appended to ``parameters.updates`` (the model mismatch booked there).
+    """
+
+    tmatrix: TMatrix
+    kind: str
+    correction: dict | None
+    chi2: float | None
+    inflation: float
+    explained: float | None
+    record: dict
+
+
+def noise_variance(tm: TMatrix) -> np.ndarray:
+    """T's recording-to-recording noise variance per row, which the update and the
+    divergence guard judge a step against.
+
+    Raises
+    ------
+    RefusedError
+        T has none (its points fit it exactly: n + 1 points for n controls and the
+        intercept leave no degree of freedom to measure the noise).
+    """
+    m = len(tm.rows)
+    nv = None if tm.noise_var is None else np.asarray(tm.noise_var, float)
+    if nv is None or nv.shape != (m,) or not np.all(np.isfinite(nv)):
+        n = len(tm.control_labels)
+        used = int(tm.quality.get("points_used", 0) or 0)
+        had = f" from {used} points" if used else ""
+        raise RefusedError(f"T has no finite noise variance per row: identified{had} for {n} "
+                           f"controls and the intercept, nothing is left to measure the "
+                           f"noise that the T update and the divergence guard judge a step "
+                           f"against; identify from at least {n + 2} points", tm.path)
+    return nv
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def update_from_point(tm: TMatrix, gamma, F, *, base: dict | None = None,
+                      record: dict | None = None, forgetting: float | None = None,
+                      correct: bool = True, fit_snr: float = 3.0, reset: float | None = None,
+                      defaults: dict | None = None) -> StepUpdate:
+    """Update T from one new point: the one owner of "update T" (docs/tmatrix.md).
+
+    Both ``hhcctl identify --prior`` (:func:`update_tmatrix`) and the loop's update after
+    every step and revert call this with the same defaults, so the same points give the
+    same T.
+
+    1. The increment from the base point (``base``, else T's ``last_point``) to the new
+       one: ``dgamma``, ``dF``. Without a base point, for the same recording, or with no
+       control change, nothing about T can be learnt: F0 is re-anchored through the point
+       (``kind`` ``"anchor"``).
+    2. The step's predicted change ``T dgamma`` (T truncated by the rank rule, as the
+       controller used it) against the achieved ``dF``: when the prediction stands
+       ``fit_snr`` times above the noise of a load difference (``sqrt(2 sum sigma_i^2)``),
+       the structured correction (phase and gain of the response,
+       :func:`hhcctl.pipelines.response_correction.fit_phase_gain`) is fitted and, if it
+       explains at least half of ``dF``, T's rows are turned and scaled by it.
+    3. RLS on the increment (Eq. (2), :func:`hhcctl.pipelines.rls.rls_increment`) with
+       forgetting alpha, P reset up to its bound when the increment's chi-square per row
+       exceeds ``reset``, and ``trace(P)`` bounded by ``trace_bound`` (the
+       identification's trace times ``identification.update_trace_ratio``).
+
+    The noise variance stays the one the identification measured between recordings
+    (model mismatch is not noise); the mismatch is booked in the update's record:
+    predicted and achieved loads, the fitted phase and gain, chi-square. F0 becomes
+    ``F - T gamma`` (the model through the newest point), which becomes ``last_point``.
 
     Parameters
     ----------
-    prior : TMatrix
-        The T to start from: its T, F0 and intercept covariance ``P_aug``
-        (:meth:`TMatrix.prior_state`).
-    gamma : ndarray, shape (N, n)
-        New control vectors, deg, in time order.
-    F : ndarray, shape (N, m)
-        Loads measured at them, in the prior's row order.
-    inputs : sequence of dict
-        ``{path, sha256, start_utc, ...}`` of each new point, appended to the history.
+    tm : TMatrix
+    gamma : ndarray (n,)
+        Controls of the new point, deg.
+    F : ndarray (m,)
+        Its loads in T's rows.
+    base : dict, optional
+        ``{"gamma_deg", "F", "sha256", "path"}`` of the point the step started from (the
+        recording a proposal was solved from); default T's ``last_point``.
+    record : dict, optional
+        ``{path, sha256, start_utc, steady, ...}`` of the new point's recording.
     forgetting : float, optional
         alpha (default ``identification.prior_forgetting``).
-    rls_form : {"textbook", "printed"}, optional
+    correct : bool
+        Fit and apply the structured correction.
+    fit_snr : float
+    reset : float, optional
+        Chi-square per row above which P is reset (default ``identification.update_reset``).
     defaults : dict, optional
 
     Returns
     -------
-    TMatrix
-        A new T (``method`` ``"rls-update"``), ``inputs`` = the prior's plus the new ones
-        (each new one with its a-priori residual RMS), ``parameters.updates`` the history
-        of updates.
-    """
-    from hhcctl.pipelines.rls import rls_continue
+    StepUpdate
 
+    Raises
+    ------
+    InputError
+        Points of the wrong size.
+    RefusedError
+        T has no finite noise variance to judge an increment against.
+    """
     alpha = _defaults.get(defaults, "identification.prior_forgetting") if forgetting is None \
         else float(forgetting)
-    form = _defaults.get(defaults, "identification.rls_form") if rls_form is None else rls_form
-    T0, F00, P0, sse0, w0 = prior.prior_state()
-    gamma = np.atleast_2d(np.asarray(gamma, dtype=float))
-    F = np.atleast_2d(np.asarray(F, dtype=float))
-    r = rls_continue(T0, F00, P0, gamma, F, forgetting=alpha, form=form, sse=sse0, weight=w0)
-    m, n = r.T.shape
-    dof = max(r.weight - n - 1, 1.0)
-    noise_var = r.sse / dof
-    se = np.sqrt(np.maximum(np.outer(noise_var, np.diag(r.P)[1:]), 0.0))
-    pop = np.asarray(prior.populated, dtype=bool)
-    Tfull = np.full_like(prior.T, np.nan)
-    Tfull[:, pop] = r.T
-    sefull = np.full_like(prior.T, np.nan)
-    sefull[:, pop] = se
-    inputs = list(inputs) or [{} for _ in range(gamma.shape[0])]
-    if len(inputs) != gamma.shape[0]:
-        raise InputError(f"{len(inputs)} input records for {gamma.shape[0]} points")
-    new_inputs = [{**dict(i), "used": True, "steady": i.get("steady", True),
-                   "gamma_deg": [float(v) for v in g], "update": True,
-                   "apriori_residual_rms": float(np.sqrt(np.mean(e ** 2)))}
-                  for i, g, e in zip(inputs, gamma, r.residuals)]
-    params = dict(prior.parameters)
-    updates = list(params.get("updates", []))
-    updates.append({"points": int(gamma.shape[0]), "forgetting": alpha, "form": form,
-                    "prior_sha256": prior.sha256, "prior_method": prior.method})
-    params["updates"] = updates
-    quality = dict(prior.quality)
-    quality["points_used"] = int(quality.get("points_used", 0)) + int(gamma.shape[0])
-    quality["effective_points"] = float(r.weight)
-    quality["residual_rms_update"] = {lab: float(x) for lab, x in
-                                      zip(prior.rows, np.sqrt(np.mean(r.residuals ** 2, 0)))}
+    reset = float(_defaults.get(defaults, "identification.update_reset") if reset is None
+                  else reset)
+    T = tm.active.copy()
+    m, n = T.shape
+    gamma = np.asarray(gamma, float)
+    F = np.asarray(F, float)
+    if gamma.shape != (n,) or F.shape != (m,):
+        raise InputError(f"a point of {gamma.size} controls and {F.size} loads for a T of "
+                         f"{n} controls and {m} rows")
+    nv = noise_variance(tm)
+    P = np.asarray(tm.P, float) if tm.P is not None and np.shape(tm.P) == (n, n) else \
+        tm.prior_state()[2][1:, 1:]
+    bound = tm.trace_bound if tm.trace_bound is not None else float(np.trace(P)) * float(
+        _defaults.get(defaults, "identification.update_trace_ratio"))
+    rec = dict(record or {})
+    point = point_record(rec.get("path"), rec.get("sha256"), rec.get("start_utc"), gamma, F)
+    base = base if base is not None else tm.last_point
+    entry = {"kind": "anchor", "point": point, "prior_sha256": tm.sha256,
+             "forgetting": alpha, "base": None}
+    correction, chi2, inflation, explained = None, None, 1.0, None
+    Tnew, Pnew = T, P
+    if base is not None:
+        gb, Fb = np.asarray(base["gamma_deg"], float), np.asarray(base["F"], float)
+        if gb.shape != (n,) or Fb.shape != (m,):
+            raise InputError(f"base point of {gb.size} controls and {Fb.size} loads for a T "
+                             f"of {n} controls and {m} rows")
+        entry["base"] = {k: base.get(k) for k in ("path", "sha256", "start_utc", "gamma_deg",
+                                                  "F")}
+        dg, dF = gamma - gb, F - Fb
+        same = point["sha256"] is not None and point["sha256"] == base.get("sha256")
+        if not same and float(np.abs(dg).max()) > 0.0:
+            pred = tm.observability().truncate(T) @ dg
+            sd = float(np.sqrt(2.0 * np.sum(nv)))
+            if correct and float(np.linalg.norm(pred)) >= fit_snr * sd:
+                pg = fit_phase_gain(tm.rows, pred, dF)
+                if pg is not None and pg.residual_ratio < 0.5:
+                    T = rotate_rows(T, tm.rows, pg.phase_deg, pg.gain)
+                    correction = {"phase_deg": pg.phase_deg, "gain": pg.gain,
+                                  "residual_ratio": pg.residual_ratio}
+            u = rls_increment(T, P, dg, dF, nv, forgetting=alpha, detect=reset,
+                              trace_max=bound)
+            Tnew, Pnew = u.T, u.P
+            chi2, inflation = _finite_or_none(u.chi2), float(u.inflation)
+            explained = float(np.linalg.norm(dF - Tnew @ dg) / max(np.linalg.norm(dF), 1e-300))
+            entry.update(kind="step", F_predicted=[float(v) for v in Fb + pred],
+                         prediction_error=_finite_or_none(
+                             np.linalg.norm(dF - pred) / max(np.linalg.norm(pred), 1e-300)),
+                         correction=correction, chi2=chi2, inflation=inflation,
+                         explained=explained)
+    pop = np.asarray(tm.populated, dtype=bool)
+    Tfull = np.full_like(tm.T, np.nan)
+    Tfull[:, pop] = Tnew
+    se = np.full_like(tm.T, np.nan)
+    se[:, pop] = np.sqrt(np.maximum(np.outer(nv, np.diag(Pnew)), 0.0))
+    entry["trace_P"] = float(np.trace(Pnew))
+    params = dict(tm.parameters)
+    params["updates"] = list(params.get("updates", []))
+    rec.update(used=True, steady=rec.get("steady", True), update=True,
+               gamma_deg=point["gamma_deg"])
+    quality = dict(tm.quality)
+    if entry["kind"] == "step":
+        quality["mismatch"] = {k: entry[k] for k in ("prediction_error", "correction", "chi2",
+                                                      "explained")}
     now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
-    return TMatrix(
-        mode=prior.mode, rows=list(prior.rows), columns=list(prior.columns),
-        populated=list(prior.populated), T=Tfull, F0=r.F0, std_error=sefull,
-        P=r.P[1:, 1:] * 1.0, noise_var=noise_var, P_aug=r.P, sse=r.sse, weight=r.weight,
-        units=prior.units, signals=list(prior.signals), harmonics=list(prior.harmonics),
-        hub=prior.hub, n_blades=prior.n_blades, operating_point=dict(prior.operating_point),
-        method="rls-update", parameters=params,
-        inputs=list(prior.inputs) + new_inputs, quality=quality,
+    new = TMatrix(
+        mode=tm.mode, rows=list(tm.rows), columns=list(tm.columns),
+        populated=list(tm.populated), T=Tfull, F0=F - Tnew @ gamma, std_error=se,
+        P=Pnew, noise_var=nv.copy(), trace_bound=bound, last_point=point, units=tm.units,
+        signals=list(tm.signals), harmonics=list(tm.harmonics), hub=tm.hub,
+        n_blades=tm.n_blades, operating_point=dict(tm.operating_point), method="rls-update",
+        parameters=params, inputs=list(tm.inputs) + [rec], quality=quality,
         created_utc=now.replace("+00:00", "Z"))
+    if entry["kind"] == "step":
+        # what the updated T says the step did: the divergence guard's "did T learn it"
+        entry["F_explained"] = [float(v) for v in Fb + new.observability().truncate(Tnew) @ dg]
+    params["updates"].append(entry)
+    return StepUpdate(tmatrix=new, kind=entry["kind"], correction=correction, chi2=chi2,
+                      inflation=inflation, explained=explained, record=entry)
 
 
-def update_tmatrix(prior, files, *, forgetting: float | None = None,
-                   rls_form: str | None = None, defaults: dict | None = None) -> TMatrix:
-    """``hhcctl identify --prior``: continue RLS from a T file with new recordings.
+def _base_point(base, tm: TMatrix) -> dict:
+    """``--base``: a recording (analysed on T's rows) or a proposal (its current point)."""
+    name = str(base)
+    if name.lower().endswith(".json"):
+        prop = Proposal.load(name, check_files=False)
+        cur = prop.predicted.get("coefficients_current") or {}
+        if any(r not in cur for r in tm.rows) or len(prop.gamma_prev_deg) != len(tm.control_labels):
+            raise InputError("proposal's current point does not have T's rows and controls",
+                             name)
+        rec = prop.recording if isinstance(prop.recording, dict) else {}
+        return point_record(rec.get("path"), rec.get("sha256"), None, prop.gamma_prev_deg,
+                            [cur[r] for r in tm.rows])
+    p = _load_points([name], tm.mode, tm.signals, tm.harmonics, tm.hub, tm.rows)[0]
+    if p.gamma.size != len(tm.control_labels):
+        raise InputError(f"base recording has {p.gamma.size} controls, T has "
+                         f"{len(tm.control_labels)}", name)
+    if not p.steady:
+        raise RefusedError(f"base recording {p.reason}", name)
+    return point_record(p.file, p.sha256, p.start_utc, p.gamma, p.F)
+
+
+def update_tmatrix(prior, files, *, base=None, forgetting: float | None = None,
+                   defaults: dict | None = None, rls_form: str | None = None) -> TMatrix:
+    """``hhcctl identify --prior``: update a T file with new recordings, one point each.
+
+    Each recording, in recording-time order, is one :func:`update_from_point` (the loop's
+    update, same defaults): the first differences against ``base`` if given, else
+    against the T's ``last_point``; a T without a last point (a file from before it was
+    stored) re-anchors F0 through the first recording and learns from the next.
 
     Parameters
     ----------
     prior : str, Path or TMatrix
         The prior T file (its mode, signals, harmonics and rows are kept).
     files : sequence of path
-        New recordings, one point each; taken in recording-time order.
-    forgetting, rls_form, defaults
-        See :func:`update_with_points`.
+        New recordings.
+    base : str or Path, optional
+        The point the first step started from, when it is not T's last point (yesterday's
+        T on today's rotor): the recording the step was solved from, or its proposal.
+    forgetting, defaults
+        See :func:`update_from_point`.
+    rls_form : str, optional
+        Only ``"textbook"`` (the update's form); kept for the command's option.
 
     Returns
     -------
@@ -600,6 +781,8 @@ def update_tmatrix(prior, files, *, forgetting: float | None = None,
     tm = prior if isinstance(prior, TMatrix) else TMatrix.read(prior)
     if not files:
         raise InputError("no new recordings given")
+    if rls_form not in (None, "textbook"):
+        raise InputError("the update of a prior T uses the textbook RLS form")
     n = len(tm.control_labels)
     points = _load_points(files, tm.mode, tm.signals, tm.harmonics, tm.hub, tm.rows)
     bad = [p for p in points if p.gamma.size != n]
@@ -615,10 +798,14 @@ def update_tmatrix(prior, files, *, forgetting: float | None = None,
     if mixed:
         raise RefusedError(f"thrust compensation differs from the prior's ({'on' if comp else 'off'}"
                            f"): {', '.join(mixed)}; the transfer matrix differs between the two")
-    out = update_with_points(
-        tm, np.array([p.gamma for p in used]), np.array([p.F for p in used]),
-        [{"path": p.file, "sha256": p.sha256, "start_utc": p.start_utc, "steady": True}
-         for p in used], forgetting=forgetting, rls_form=rls_form, defaults=defaults)
+    anchor = _base_point(base, tm) if base is not None else None
+    out = tm
+    for p in used:
+        up = update_from_point(out, p.gamma, p.F, base=anchor, forgetting=forgetting,
+                               defaults=defaults,
+                               record={"path": p.file, "sha256": p.sha256,
+                                       "start_utc": p.start_utc, "steady": True})
+        out, anchor = up.tmatrix, None
     out.inputs += [{"path": p.file, "sha256": p.sha256, "start_utc": p.start_utc,
                     "steady": False, "used": False, "gamma_deg": [float(v) for v in p.gamma],
                     "reason": p.reason} for p in points if not p.steady]
@@ -626,121 +813,3 @@ def update_tmatrix(prior, files, *, forgetting: float | None = None,
         {"path": p.file, "reason": p.reason} for p in points if not p.steady]
     out.operating_point["last_start_utc"] = used[-1].start_utc
     return out
-
-
-@dataclass
-class StepUpdate:
-    """What the loop's update after one step did to T.
-
-    Attributes
-    ----------
-    tmatrix : TMatrix
-        The updated T.
-    correction : dict or None
-        ``{"phase_deg", "gain", "residual_ratio"}`` of the phase/gain correction applied,
-        None when the step's predicted change was too small against the noise to fit it
-        or the fit explained too little of it.
-    chi2 : float
-        The increment's normalised innovation against the corrected T (about m when it
-        describes the rotor).
-    inflation : float
-        The covariance reset factor of the RLS update (1: none).
-    explained : float
-        ``|dF - T_new dgamma| / |dF|`` after the update.
-    """
-
-    tmatrix: TMatrix
-    correction: dict | None
-    chi2: float
-    inflation: float
-    explained: float
-
-
-def update_on_step(tm: TMatrix, gamma_before, F_before, gamma_after, F_after, *,
-                   input_record: dict | None = None, forgetting: float | None = None,
-                   correct: bool = True, fit_snr: float = 3.0, detect: float = float("inf"),
-                   defaults: dict | None = None) -> StepUpdate:
-    """The loop's update of T after a step: phase/gain correction, then Eq. (2).
-
-    1. The step's predicted change ``T dgamma`` (T without its unobservable directions,
-       as the controller used it) and the achieved ``dF``: when the prediction stands
-       ``fit_snr`` times above the noise of a load difference
-       (``sqrt(2 sum sigma_i^2)``), the phase and gain of the response are fitted
-       (:func:`hhcctl.pipelines.response_correction.fit_phase_gain`) and, if they explain
-       at least half of ``dF``, T's rows are turned and scaled by them.
-    2. RLS on the increment (Eq. (2), :func:`hhcctl.pipelines.rls.rls_increment`) with
-       forgetting alpha: what the two parameters do not explain.
-
-    F0 becomes ``F_after - T gamma_after`` (the model through the newest point); P is the
-    covariance scale of T's rows; ``P_aug`` and ``weight`` are dropped (a later
-    ``identify --prior`` rebuilds them from the inputs, which now hold the step).
-
-    Parameters
-    ----------
-    tm : TMatrix
-    gamma_before, F_before, gamma_after, F_after : ndarray
-        The step's two points (controls in deg, loads in T's rows).
-    input_record : dict, optional
-        ``{path, sha256, ...}`` of the step's recording, appended to ``inputs``.
-    forgetting : float, optional
-        alpha (default ``identification.prior_forgetting``).
-    correct : bool
-        Fit and apply the phase/gain correction.
-    fit_snr : float
-    detect : float
-        Covariance reset threshold of :func:`rls_increment` (off by default: the
-        correction takes that role for this kind of error).
-    defaults : dict, optional
-
-    Returns
-    -------
-    StepUpdate
-    """
-    from hhcctl.pipelines.response_correction import fit_phase_gain, rotate_rows
-    from hhcctl.pipelines.rls import rls_increment
-
-    alpha = _defaults.get(defaults, "identification.prior_forgetting") if forgetting is None \
-        else float(forgetting)
-    T = tm.active.copy()
-    n = T.shape[1]
-    P = tm.P if tm.P is not None and np.shape(tm.P) == (n, n) else \
-        tm.prior_state()[2][1:, 1:]
-    nv = np.asarray(tm.noise_var if tm.noise_var is not None else np.ones(len(tm.rows)), float)
-    dg = np.asarray(gamma_after, float) - np.asarray(gamma_before, float)
-    dF = np.asarray(F_after, float) - np.asarray(F_before, float)
-    pred = tm.observability().truncate(T) @ dg
-    sd = float(np.sqrt(2.0 * np.sum(nv)))
-    correction = None
-    if correct and float(np.linalg.norm(pred)) >= fit_snr * sd:
-        pg = fit_phase_gain(tm.rows, pred, dF)
-        if pg is not None and pg.residual_ratio < 0.5:
-            T = rotate_rows(T, tm.rows, pg.phase_deg, pg.gain)
-            correction = {"phase_deg": pg.phase_deg, "gain": pg.gain,
-                          "residual_ratio": pg.residual_ratio}
-    u = rls_increment(T, P, dg, dF, nv, forgetting=alpha, detect=detect)
-    explained = float(np.linalg.norm(dF - u.T @ dg) / max(np.linalg.norm(dF), 1e-300))
-    pop = np.asarray(tm.populated, dtype=bool)
-    Tfull = np.full_like(tm.T, np.nan)
-    Tfull[:, pop] = u.T
-    se = np.full_like(tm.T, np.nan)
-    se[:, pop] = np.sqrt(np.maximum(np.outer(nv, np.diag(u.P)), 0.0))
-    params = dict(tm.parameters)
-    params["updates"] = list(params.get("updates", [])) + [{
-        "kind": "step", "forgetting": alpha, "correction": correction, "chi2": u.chi2,
-        "inflation": u.inflation, "explained": explained, "prior_sha256": tm.sha256}]
-    rec = dict(input_record or {})
-    rec.update(used=True, steady=rec.get("steady", True), update=True,
-               gamma_deg=[float(v) for v in np.asarray(gamma_after, float)],
-               apriori_residual_rms=float(np.sqrt(np.mean(u.residual ** 2))))
-    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
-    new = TMatrix(
-        mode=tm.mode, rows=list(tm.rows), columns=list(tm.columns),
-        populated=list(tm.populated), T=Tfull,
-        F0=np.asarray(F_after, float) - u.T @ np.asarray(gamma_after, float), std_error=se,
-        P=u.P, noise_var=nv.copy(), units=tm.units, signals=list(tm.signals),
-        harmonics=list(tm.harmonics), hub=tm.hub, n_blades=tm.n_blades,
-        operating_point=dict(tm.operating_point), method="rls-update", parameters=params,
-        inputs=list(tm.inputs) + [rec], quality=dict(tm.quality),
-        created_utc=now.replace("+00:00", "Z"))
-    return StepUpdate(tmatrix=new, correction=correction, chi2=u.chi2, inflation=u.inflation,
-                      explained=explained)

@@ -275,7 +275,8 @@ class IncrementUpdate:
 
 def rls_increment(T: np.ndarray, P: np.ndarray, dgamma: np.ndarray, dF: np.ndarray,
                   noise_var: np.ndarray, *, forgetting: float = 1.0, form: str = "textbook",
-                  detect: float = 4.0, max_inflation: float = 1.0e3) -> IncrementUpdate:
+                  detect: float = 4.0, max_inflation: float = 1.0e3,
+                  trace_max: float | None = None) -> IncrementUpdate:
     """Eq. (2) on one increment, with P inflated when the increment contradicts T.
 
     The a-priori error of an increment has, if T is right, the variance
@@ -303,6 +304,11 @@ def rls_increment(T: np.ndarray, P: np.ndarray, dgamma: np.ndarray, dF: np.ndarr
     detect : float
         Threshold on ``chi2 / m``; ``inf`` disables the reset.
     max_inflation : float
+    trace_max : float, optional
+        Bound on ``trace(P)`` (deg^-2): the reset inflates P at most up to it, and P after
+        the update is scaled down to it. Forgetting with steps that carry no information
+        (near-zero increments) otherwise grows P by ``1/alpha`` per step without end
+        (x1.25 at alpha 0.8: over 40 steps the rank rule lost every direction of T).
 
     Returns
     -------
@@ -319,6 +325,10 @@ def rls_increment(T: np.ndarray, P: np.ndarray, dgamma: np.ndarray, dF: np.ndarr
     inflation = 1.0
     if chi2 / m > detect:
         inflation = float(min(chi2 / m, max_inflation))
+        if trace_max is not None:
+            inflation = max(1.0, min(inflation, float(trace_max) / max(np.trace(P), 1e-300)))
         P = P * inflation
     T2, P2 = rls_step(T, P, dg, dF, forgetting, form)
+    if trace_max is not None and np.trace(P2) > trace_max:
+        P2 = P2 * (float(trace_max) / float(np.trace(P2)))
     return IncrementUpdate(T=T2, P=P2, chi2=chi2, inflation=inflation, residual=e)

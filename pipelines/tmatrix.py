@@ -88,6 +88,19 @@ def _check_types(doc: dict, path) -> None:
     if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float))
                           or not math.isfinite(w) or w < 0):
         bad.append("covariance.weight")
+    tb = cov.get("trace_bound") if isinstance(cov, dict) else None
+    if tb is not None and (isinstance(tb, bool) or not isinstance(tb, (int, float))
+                           or not math.isfinite(tb) or tb <= 0):
+        bad.append("covariance.trace_bound")
+    lp = doc.get("last_point")
+    if lp is not None and not (
+            isinstance(lp, dict) and isinstance(lp.get("sha256", ""), (str, type(None)))
+            and all(isinstance(lp.get(k), list) and lp[k]
+                    and all(is_finite_number(v, -1e300, 1e300) for v in lp[k])
+                    for k in ("gamma_deg", "F"))
+            and len(lp["F"]) == len(doc.get("rows") or [])
+            and len(lp["gamma_deg"]) == sum(bool(p) for p in doc.get("populated") or [])):
+        bad.append("last_point")
     if bad:
         raise FormatError(f"field(s) of the wrong type: {', '.join(bad)}", path, "schema")
 
@@ -232,6 +245,13 @@ class TMatrix:
         after RLS updates with forgetting).
     weight : float or None
         Effective number of points behind ``P_aug`` and ``sse``.
+    trace_bound : float or None
+        The largest ``trace(P)`` an update may leave (deg^-2): the identification's, so
+        that forgetting never makes T less certain than it was identified
+        (:func:`hhcctl.pipelines.identification.update_from_point`).
+    last_point : dict or None
+        The newest point T has seen on its rotor, what the next update differences
+        against: ``{"path", "sha256", "start_utc", "gamma_deg", "F"}`` (F in ``rows``).
     units : dict
         ``{"rows": {label: unit}, "columns": "deg"}``.
     signals : list of str
@@ -267,6 +287,8 @@ class TMatrix:
     P_aug: np.ndarray | None = None
     sse: np.ndarray | None = None
     weight: float | None = None
+    trace_bound: float | None = None
+    last_point: dict | None = None
     units: dict = field(default_factory=dict)
     signals: list = field(default_factory=list)
     harmonics: list = field(default_factory=list)
@@ -309,16 +331,18 @@ class TMatrix:
                 "P_aug": _matrix_to_json(self.P_aug),
                 "sse": _matrix_to_json(self.sse),
                 "weight": None if self.weight is None else float(self.weight),
+                "trace_bound": None if self.trace_bound is None else float(self.trace_bound),
             },
+            "last_point": json_safe(self.last_point),
             "units": self.units,
             "signals": list(self.signals),
             "harmonics": [int(h) for h in self.harmonics],
             "hub": bool(self.hub),
             "n_blades": int(self.n_blades),
-            "operating_point": self.operating_point,
+            "operating_point": json_safe(self.operating_point),
             "method": self.method,
-            "parameters": self.parameters,
-            "inputs": self.inputs,
+            "parameters": json_safe(self.parameters),
+            "inputs": json_safe(self.inputs),
             "quality": json_safe(self.quality),
             "created_utc": self.created_utc,
         }
@@ -401,6 +425,9 @@ class TMatrix:
                    P_aug=_matrix_from_json(cov.get("P_aug"), path, "P_aug"),
                    sse=_matrix_from_json(cov.get("sse"), path, "sse"),
                    weight=None if cov.get("weight") is None else float(cov["weight"]),
+                   trace_bound=(None if cov.get("trace_bound") is None
+                                else float(cov["trace_bound"])),
+                   last_point=doc.get("last_point"),
                    units=doc.get("units", {}), signals=list(doc.get("signals", [])),
                    harmonics=list(doc.get("harmonics", [])), hub=bool(doc.get("hub", False)),
                    n_blades=int(doc.get("n_blades", 4)),

@@ -1,4 +1,5 @@
-"""RLS continued from a prior T (``identify --prior``): equals the batch fit at alpha = 1."""
+"""RLS continued from a prior (``rls_continue``) and the one T update (``identify --prior``,
+the loop): the same points give the same T, P bounded, F0 re-anchored."""
 
 import json
 
@@ -10,7 +11,7 @@ from hhcctl.cli import cli
 from hhcctl.errors import InputError
 from hhcctl.pipelines.batch_ls import batch_identify
 from hhcctl.pipelines.excitation import make_schedule
-from hhcctl.pipelines.identification import identify
+from hhcctl.pipelines.identification import identify, point_record, update_from_point
 from hhcctl.pipelines.rls import rls_continue
 from hhcctl.pipelines.tmatrix import TMatrix
 from synthetic_plant import tracking_plant, write_schedule
@@ -73,44 +74,110 @@ def recordings(tmp_path_factory):
     return d, paths
 
 
-def test_identify_prior_with_forgetting_one_equals_the_batch_fit_on_the_same_recordings(recordings):
+def _point(path, tm):
+    from hhcctl.pipelines.analysis import analyze
+    from hhcctl.controls import gamma_from_controls
+    from hhcctl.atomic_files import file_sha256
+
+    res = analyze(path, harmonics=tuple(tm.harmonics), signals=list(tm.signals))
+    return (gamma_from_controls(res.controls, tm.mode, str(path)), res.vector(tm.rows),
+            {"path": str(path), "sha256": file_sha256(path), "start_utc": str(res.start_utc),
+             "steady": True})
+
+
+def test_identify_prior_and_the_loop_give_the_same_t_from_the_same_points(recordings):
+    """One owner of "update T from a new point": identify --prior (CLI) and the loop's call
+    (update_from_point with the step's base recording) write the same T."""
     d, paths = recordings
     r = CliRunner().invoke(cli, ["identify", *map(str, paths[:9]), "--mode", "tracking",
                                  "-o", str(d / "T1.json")])
     assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(cli, ["identify", "--prior", str(d / "T1.json"),
-                                 *map(str, paths[9:]), "--forgetting", "1",
-                                 "-o", str(d / "T2.json")])
+    prior = TMatrix.read(d / "T1.json")
+    assert prior.last_point["sha256"] in {i["sha256"] for i in prior.inputs}
+    # by hand: the step from recording 9 to recording 10, base given explicitly
+    r = CliRunner().invoke(cli, ["identify", "--prior", str(d / "T1.json"), "--base",
+                                 str(paths[9]), str(paths[10]), "-o", str(d / "T2.json")])
     assert r.exit_code == 0, r.output
-    upd = TMatrix.read(d / "T2.json")
-    full = identify(list(map(str, paths)), "tracking")
-    np.testing.assert_allclose(upd.active, full.active, rtol=1e-8, atol=1e-8)
-    np.testing.assert_allclose(upd.F0, full.F0, rtol=1e-8, atol=1e-8)
-    np.testing.assert_allclose(upd.noise_var, full.noise_var, rtol=1e-6)
-    np.testing.assert_allclose(upd.std_error[:, :4], full.std_error[:, :4], rtol=1e-6)
-    # the history of inputs: the prior's nine, then the seven new ones in time order
-    doc = json.loads((d / "T2.json").read_text())
-    assert [i["path"] for i in doc["inputs"]] == list(map(str, paths))
-    assert [bool(i.get("update")) for i in doc["inputs"]] == [False] * 9 + [True] * 7
-    assert doc["version"] == 2 and doc["method"] == "rls-update"
-    assert doc["parameters"]["updates"][0]["forgetting"] == 1.0
+    by_hand = TMatrix.read(d / "T2.json")
+    # the loop: the same two points through the library
+    gb, Fb, rb = _point(paths[9], prior)
+    ga, Fa, ra = _point(paths[10], prior)
+    loop = update_from_point(prior, ga, Fa, base=point_record(rb["path"], rb["sha256"],
+                                                              None, gb, Fb), record=ra)
+    np.testing.assert_array_equal(by_hand.active, loop.tmatrix.active)
+    np.testing.assert_array_equal(by_hand.F0, loop.tmatrix.F0)
+    np.testing.assert_array_equal(by_hand.P, loop.tmatrix.P)
+    np.testing.assert_array_equal(by_hand.noise_var, prior.noise_var)   # noise is kept
+    up = by_hand.parameters["updates"][-1]
+    assert up["kind"] == "step" and up["base"]["sha256"] == rb["sha256"]
+    assert up["point"]["sha256"] == ra["sha256"] and by_hand.last_point["sha256"] == ra["sha256"]
+    for k in ("F_predicted", "F_explained", "chi2", "prediction_error", "explained"):
+        assert k in up
+    # without --base it differences against T's last point, the same as the loop would
+    r = CliRunner().invoke(cli, ["identify", "--prior", str(d / "T2.json"), str(paths[11]),
+                                 "-o", str(d / "T3.json")])
+    assert r.exit_code == 0, r.output
+    g3, F3, r3 = _point(paths[11], prior)
+    again = update_from_point(by_hand, g3, F3, record=r3)
+    np.testing.assert_array_equal(TMatrix.read(d / "T3.json").active, again.tmatrix.active)
+    assert TMatrix.read(d / "T3.json").parameters["updates"][-1]["base"]["sha256"] == ra["sha256"]
 
 
-def test_identify_prior_from_a_version_1_file_rebuilds_the_covariance(recordings):
+def test_a_t_without_a_last_point_re_anchors_through_the_first_recording(recordings):
     d, paths = recordings
     tm = identify(list(map(str, paths[:9])), "tracking")
     doc = tm.to_json()
     doc["version"] = 1
     for k in ("P_aug", "sse", "weight"):
         doc["covariance"].pop(k)
+    doc.pop("last_point")
     (d / "T1v1.json").write_text(json.dumps(doc))
     r = CliRunner().invoke(cli, ["identify", "--prior", str(d / "T1v1.json"),
-                                 *map(str, paths[9:]), "--forgetting", "1",
-                                 "-o", str(d / "T2v1.json")])
+                                 *map(str, paths[9:11]), "-o", str(d / "T2v1.json")])
     assert r.exit_code == 0, r.output
-    full = identify(list(map(str, paths)), "tracking")
-    np.testing.assert_allclose(TMatrix.read(d / "T2v1.json").active, full.active, rtol=1e-8,
-                               atol=1e-8)
+    out = TMatrix.read(d / "T2v1.json")
+    assert [u["kind"] for u in out.parameters["updates"]] == ["anchor", "step"]
+    # the anchor changed nothing but F0; the step then learnt from 9 -> 10
+    g9, F9, _ = _point(paths[9], tm)
+    anchored = update_from_point(TMatrix.read(d / "T1v1.json"), g9, F9)
+    np.testing.assert_array_equal(anchored.tmatrix.active, tm.active)
+    np.testing.assert_allclose(anchored.tmatrix.F0, F9 - tm.active @ g9,
+                               atol=1e-9 * np.abs(F9).max())
+
+
+def test_p_stays_bounded_and_the_rank_holds_over_forty_uninformative_steps(recordings):
+    """At forgetting 0.8 with near-zero steps P grew x1.25 per step (issue 20: over 40 steps
+    its diagonal went 4 -> 7000 and the rank fell to 0). The trace bound holds it."""
+    d, paths = recordings
+    tm = identify(list(map(str, paths[:9])), "tracking")
+    rank0 = tm.observability().rank
+    rng = np.random.default_rng(4)
+    g = np.asarray(tm.last_point["gamma_deg"])
+    F = np.asarray(tm.last_point["F"])
+    sd = np.sqrt(tm.noise_var)
+    cur = tm
+    for k in range(40):
+        g2 = g + 1e-4 * rng.normal(size=4)              # steps well below the noise
+        F2 = F + cur.active @ (g2 - g) + sd * rng.normal(size=F.size)
+        cur = update_from_point(cur, g2, F2, record={"sha256": f"{k:064x}"}).tmatrix
+        g, F = g2, F2
+        assert np.trace(cur.P) <= cur.trace_bound * (1 + 1e-12)
+    assert cur.trace_bound == pytest.approx(10.0 * np.trace(tm.P))
+    assert cur.observability().rank == rank0
+
+
+def test_an_exact_fit_t_is_refused_by_the_update_and_by_solve(recordings, tmp_path):
+    """n + 1 points fit exactly: no noise variance is left for the update or the guard
+    (issue 26: a NaN reached the JSON writer). A one-line refusal instead."""
+    d, paths = recordings
+    r = CliRunner().invoke(cli, ["identify", *map(str, paths[:5]), "--mode", "tracking",
+                                 "-o", str(tmp_path / "T.json")])
+    assert r.exit_code == 0, r.output
+    json.loads((tmp_path / "T.json").read_text())               # valid JSON (nulls)
+    r = CliRunner().invoke(cli, ["identify", "--prior", str(tmp_path / "T.json"),
+                                 str(paths[6]), "-o", str(tmp_path / "T2.json")])
+    assert r.exit_code == 1 and "no finite noise variance" in r.output, r.output
+    assert r.output.count("\n") == 1 and not (tmp_path / "T2.json").exists()
 
 
 def test_identify_without_mode_or_prior_is_bad_input(recordings):

@@ -50,7 +50,11 @@ def excite_cmd(mode, limit, points, shape, zero_sum, seed, blades, thrust_compen
 @click.option("--mode", type=click.Choice(["tracking", "hhc"]), default=None,
               help="Required unless --prior (which fixes mode, signals and harmonics).")
 @click.option("--prior", type=click.Path(dir_okay=False), default=None,
-              help="Continue RLS (Eq. 2) from this T file's T, F0 and P with FILES.")
+              help="Update this T file with FILES, one point each (the loop's update: "
+                   "docs/tmatrix.md, \"Updating T\").")
+@click.option("--base", type=click.Path(dir_okay=False), default=None,
+              help="With --prior: the recording (or proposal) the first step started from, "
+                   "when it is not the T's last point (yesterday's T on today's rotor).")
 @signals_option(help="Comma-separated signals (default Z1,Z2,Z3,Z4 / Fx,Fy,Fz,Mx).")
 @click.option("--hub", is_flag=True, help="Hub loads from the balance calibration.")
 @harmonics_option(default="1", help="Orders n, e.g. 1 or 4.")
@@ -71,7 +75,7 @@ def excite_cmd(mode, limit, points, shape, zero_sum, seed, blades, thrust_compen
               help="Use recordings that are not steady too (with a warning).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True)
 @json_option
-def identify_cmd(files, campaign, test_points, mode, prior, signals, hub, harmonics, method,
+def identify_cmd(files, campaign, test_points, mode, prior, base, signals, hub, harmonics, method,
                  forgetting, p0, rls_form, weighted, columns, outlier_threshold, drop_outliers,
                  config, settle, allow_unsteady, output, as_json):
     """Identify the transfer matrix T from FILES (one identification point each), from the
@@ -84,9 +88,12 @@ def identify_cmd(files, campaign, test_points, mode, prior, signals, hub, harmon
     if prior is not None:
         if not files:
             raise InputError("--prior needs the new recordings FILES")
-        tm = update_tmatrix(prior, list(files), forgetting=forgetting, rls_form=rls_form,
+        tm = update_tmatrix(prior, list(files), base=base, forgetting=forgetting,
+                            rls_form=rls_form,
                             defaults=load_defaults(config))
         return _write_and_show(tm, output, as_json)
+    if base is not None:
+        raise InputError("--base goes with --prior")
     if mode is None:
         raise InputError("--mode is required (unless --prior gives it)")
     points = None

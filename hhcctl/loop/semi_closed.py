@@ -739,6 +739,13 @@ def _steps(run: _Run) -> None:
         # As in the paper: all dynamic inputs back to zero before the controller starts,
         # so the rig applies what the first proposal starts from (the baseline's state).
         run.set_controls([0.0] * len(_gamma_from(baseline["controls"], s.mode)), "zero")
+    if s.steps and (s.update_tmatrix or s.guard):
+        from hhcctl.pipelines.identification import noise_variance
+        from hhcctl.pipelines.tmatrix import TMatrix
+
+        # too few identification points for the update and the guard: a refusal before
+        # any step is pushed (a resumed run is refused again, never skips it)
+        noise_variance(TMatrix.read(_current_t(run)))
     guard = _GuardRun(run, baseline) if s.guard else None
     for k in range(k0, s.steps + 1):
         before = current
@@ -953,17 +960,22 @@ def _entry_of(run: _Run, recording: Path) -> dict:
 def _update_t(run: _Run, k: int, phase: str, before: Path, after: Path) -> None:
     """The update after a step or a revert (phase/gain correction, then RLS on the
     increment), written as the next T version and journaled."""
-    from hhcctl.pipelines.identification import update_on_step
+    from hhcctl.pipelines.defaults import load_defaults
+    from hhcctl.pipelines.identification import point_record, update_from_point
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = TMatrix.read(_current_t(run))
     eb, ea = _entry_of(run, before), _entry_of(run, after)
     gb, ga = (np.array(_gamma_from(e["controls"], run.s.mode)) for e in (eb, ea))
-    up = update_on_step(tm, gb, _loads(tm, before), ga, _loads(tm, after),
-                        forgetting=run.s.forgetting,
-                        input_record={"path": ea["path"], "sha256": ea.get("sha256"),
-                                      "steady": bool(ea.get("steady", True)), "phase": phase,
-                                      "step": k})
+    # the one T update (identify --prior's): the step's increment from the recording it
+    # was solved from, with the run's defaults
+    up = update_from_point(tm, ga, _loads(tm, after),
+                           base=point_record(eb["path"], eb.get("sha256"), None, gb,
+                                             _loads(tm, before)),
+                           forgetting=run.s.forgetting, defaults=load_defaults(run.s.config),
+                           record={"path": ea["path"], "sha256": ea.get("sha256"),
+                                   "steady": bool(ea.get("steady", True)), "phase": phase,
+                                   "step": k})
     version = sum(1 for e in run.events if e.get("event") == "t_updated") + 1
     _, digest = _write_t(run, up.tmatrix, version)
     run.log("t_updated", step=k, phase=phase, version_file=_t_name(version), sha256=digest,
