@@ -221,6 +221,11 @@ class ControlSpec:
         the unobservable directions of T under the rank rule
         (:meth:`hhcctl.pipelines.tmatrix.TMatrix.observability`). What the thrust
         equality already fixes is taken out of them.
+    cautious : ndarray, shape (n, n), optional
+        The cautious term ``C`` (load units^2 per deg^2, absolute): the step also pays
+        ``(gamma - gamma_k)^T C (gamma - gamma_k)``, the expected extra load norm from T's
+        own uncertainty, ``C = sum_i w_F,i sigma_i^2 P`` (``cov(T[i, :]) = sigma_i^2 P``):
+        the control change shrinks where T is uncertain and not where it is well known.
     weight_T : ndarray, shape (m, n), optional
         The T whose ``trace(T^T W_F T) / n`` sets the weight scale s (default ``T``): the
         untruncated T when ``T`` is its rank-rule truncation, so that the control weights
@@ -244,6 +249,7 @@ class ControlSpec:
     weights_relative: bool = True
     thrust_compensation: bool = False
     weight_T: np.ndarray | None = None
+    cautious: np.ndarray | None = None
 
     @classmethod
     def from_defaults(cls, mode, labels, rows, T, delta, values=None, **overrides):
@@ -397,8 +403,12 @@ class Controller:
         self.weight_scale = scale
         Wg = _diag(s.w_gamma, n, "w_gamma") * scale
         Wd = _diag(s.w_dgamma, n, "w_dgamma") * scale
-        H = TWT + np.diag(Wg + Wd)
-        self._wF, self._Wg, self._Wd = wF, Wg, Wd
+        C = np.zeros((n, n)) if s.cautious is None else np.asarray(s.cautious, dtype=float)
+        if C.shape != (n, n) or not np.all(np.isfinite(C)):
+            raise InputError(f"the cautious term must be a finite {n} x {n} matrix")
+        C = 0.5 * (C + C.T)
+        H = TWT + np.diag(Wg + Wd) + C
+        self._wF, self._Wg, self._Wd, self._C = wF, Wg, Wd, C
         self.H = H
         lam = float(s.min_adjust) * scale * s.delta
         nt = n if lam > 0 else 0
@@ -420,7 +430,7 @@ class Controller:
             P[nzg:, nzg:] += 1e-10 * scale * np.eye(nt)
         # q = Q1 F - Q2 gamma_k + qt
         self._Q1 = E.T @ M1
-        self._Q2 = E.T @ (TWT + np.diag(Wd))
+        self._Q2 = E.T @ (TWT + np.diag(Wd) + C)
         self._qt = np.zeros(nz)
         self._qt[nzg:] = lam
         # inequalities: G z <= h0 + Hg gamma_k
@@ -920,7 +930,7 @@ class ControlStep:
         F_pred, gamma = self.F_pred, self.gamma
         dg = gamma - self.gamma_prev
         return 0.5 * float(F_pred @ (c._wF * F_pred) + gamma @ (c._Wg * gamma)
-                           + dg @ (c._Wd * dg)) + c._lam * float(np.abs(dg).sum())
+                           + dg @ (c._Wd * dg) + dg @ c._C @ dg) + c._lam * float(np.abs(dg).sum())
 
     def to_result(self) -> ControlResult:
         """The plain (picklable) :class:`ControlResult`."""

@@ -32,7 +32,7 @@ from hhcctl.controls import control_labels, gamma_from_controls
 from hhcctl.pipelines.proposal import Proposal
 from hhcctl.pipelines.response_correction import fit_phase_gain, rotate_rows
 from hhcctl.pipelines.rls import rls_increment
-from hhcctl.pipelines.tmatrix import TMatrix
+from hhcctl.pipelines.tmatrix import TMatrix, noise_variance
 
 __all__ = ["identify", "identify_points", "update_tmatrix", "update_from_point", "StepUpdate", "noise_variance",
            "point_record", "row_labels", "default_signals", "check_excitation",
@@ -550,29 +550,6 @@ class StepUpdate:
     record: dict
 
 
-def noise_variance(tm: TMatrix) -> np.ndarray:
-    """T's recording-to-recording noise variance per row, which the update and the
-    divergence guard judge a step against.
-
-    Raises
-    ------
-    RefusedError
-        T has none (its points fit it exactly: n + 1 points for n controls and the
-        intercept leave no degree of freedom to measure the noise).
-    """
-    m = len(tm.rows)
-    nv = None if tm.noise_var is None else np.asarray(tm.noise_var, float)
-    if nv is None or nv.shape != (m,) or not np.all(np.isfinite(nv)):
-        n = len(tm.control_labels)
-        used = int(tm.quality.get("points_used", 0) or 0)
-        had = f" from {used} points" if used else ""
-        raise RefusedError(f"T has no finite noise variance per row: identified{had} for {n} "
-                           f"controls and the intercept, nothing is left to measure the "
-                           f"noise that the T update and the divergence guard judge a step "
-                           f"against; identify from at least {n + 2} points", tm.path)
-    return nv
-
-
 def _finite_or_none(x):
     x = float(x)
     return x if np.isfinite(x) else None
@@ -581,7 +558,7 @@ def _finite_or_none(x):
 def update_from_point(tm: TMatrix, gamma, F, *, base: dict | None = None,
                       record: dict | None = None, forgetting: float | None = None,
                       correct: bool = True, fit_snr: float = 3.0, reset: float | None = None,
-                      defaults: dict | None = None) -> StepUpdate:
+                      anchor: bool = False, defaults: dict | None = None) -> StepUpdate:
     """Update T from one new point: the one owner of "update T" (docs/tmatrix.md).
 
     Both ``hhcctl identify --prior`` (:func:`update_tmatrix`) and the loop's update after
@@ -627,6 +604,8 @@ def update_from_point(tm: TMatrix, gamma, F, *, base: dict | None = None,
     fit_snr : float
     reset : float, optional
         Chi-square per row above which P is reset (default ``identification.update_reset``).
+    anchor : bool
+        Only re-anchor F0 through the point (T's first point on a new rotor).
     defaults : dict, optional
 
     Returns
@@ -658,7 +637,7 @@ def update_from_point(tm: TMatrix, gamma, F, *, base: dict | None = None,
         _defaults.get(defaults, "identification.update_trace_ratio"))
     rec = dict(record or {})
     point = point_record(rec.get("path"), rec.get("sha256"), rec.get("start_utc"), gamma, F)
-    base = base if base is not None else tm.last_point
+    base = None if anchor else base if base is not None else tm.last_point
     entry = {"kind": "anchor", "point": point, "prior_sha256": tm.sha256,
              "forgetting": alpha, "base": None}
     correction, chi2, inflation, explained = None, None, 1.0, None
@@ -779,8 +758,15 @@ def update_tmatrix(prior, files, *, base=None, forgetting: float | None = None,
         the prior's operating point.
     """
     tm = prior if isinstance(prior, TMatrix) else TMatrix.read(prior)
-    if not files:
+    if not files and base is None:
         raise InputError("no new recordings given")
+    if not files:
+        # the anchor alone: T's first point on this rotor (the step policy's baseline)
+        b = _base_point(base, tm)
+        return update_from_point(tm, b["gamma_deg"], b["F"], base=None, forgetting=forgetting,
+                                 defaults=defaults, record={"path": b["path"],
+                                 "sha256": b["sha256"], "start_utc": b["start_utc"]},
+                                 anchor=True).tmatrix
     if rls_form not in (None, "textbook"):
         raise InputError("the update of a prior T uses the textbook RLS form")
     n = len(tm.control_labels)

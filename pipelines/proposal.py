@@ -44,7 +44,7 @@ from hhcctl.controls import (CONSTRAINTS, MODES, ControlLimits, control_labels,
 from hhcctl.errors import FormatError, InputError, RefusedError
 
 __all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256", "canonical_tag", "signing_key",
-           "propose", "check_resolves"]
+           "propose", "propose_next", "check_resolves"]
 
 FORMAT = "hhcctl-proposal"
 VERSION = 2
@@ -643,3 +643,75 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
         created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
         .replace("+00:00", "Z"),
         extra={"revert": {"reason": reason}})
+
+
+def propose_next(tmatrix, recording, limit: float, *, step_gain: float | None = None,
+                 settings=None, **kw) -> Proposal:
+    """``hhcctl solve``: the next proposal under the step policy (docs/loop.md).
+
+    The policy's state is rebuilt from T's update history
+    (:meth:`hhcctl.pipelines.step_policy.StepPolicy.from_tmatrix`); which rule applies
+    depends on where ``recording`` stands in it:
+
+    * T's last point, after an update (``identify --prior``, or the anchor of a T on a
+      new rotor, ``identify --prior T --base BASELINE``): the policy decides: the first
+      step's gain (``first-step``), the step with its gain (``relaxed``, ``held``,
+      ``damped``), the revert to the best controls recorded (``revert``, a revert
+      proposal), or a refusal (``stop``);
+    * any other recording (a T as identified, the paper's frozen-T steps): a full step
+      (``full``).
+
+    ``proposal.extra["policy"]`` records ``{action, gain, revert_to, rule, reason}``.
+
+    Parameters
+    ----------
+    tmatrix : str, Path or TMatrix
+    recording : str or Path
+    limit : float
+    step_gain : float, optional
+        The operator's own step gain (rule ``operator``); a revert or a stop still holds.
+    settings : PolicySettings, optional
+    **kw
+        :func:`propose`'s controller settings.
+
+    Raises
+    ------
+    RefusedError
+        The policy stops (a second divergence in a row), T has no noise variance, or
+        :func:`propose`'s refusals.
+    """
+    from hhcctl.pipelines.step_policy import NextStep, StepPolicy
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
+    updates = [u for u in (tm.parameters or {}).get("updates", [])
+               if isinstance(u, dict) and u.get("kind") in ("step", "anchor")]
+    last = (tm.last_point or {}).get("sha256")
+    if updates and file_sha256(recording) == last:
+        nxt = StepPolicy.from_tmatrix(tm, settings).next()
+    else:
+        nxt = NextStep("step", 1.0, None, "full",
+                       "no step history of T ends at this recording: a full step as "
+                       "identified (identify --prior after each step, or --base to anchor "
+                       "a T on a new rotor first, lets the step policy judge the steps)")
+    if nxt.action == "stop":
+        raise RefusedError(f"step policy: {nxt.reason}", tm.path)
+    if nxt.action == "revert":
+        best = pol.state.best_F
+        prop = revert_proposal(tm, recording, nxt.revert_to, limit,
+                               reason=nxt.reason,
+                               loads_at_target=None if best is None
+                               else dict(zip(tm.rows, best)),
+                               constraint=kw.get("constraint") or "l1",
+                               thrust_compensation=bool(
+                                   kw["thrust_compensation"]
+                                   if kw.get("thrust_compensation") is not None
+                                   else tm.operating_point.get("thrust_compensation", False)))
+    else:
+        if step_gain is not None:
+            nxt = NextStep("step", float(step_gain), None, "operator",
+                           f"the operator's step gain {float(step_gain):.2g} (the policy "
+                           f"would take {nxt.gain:.2g}: {nxt.rule})")
+        prop = propose(tm, recording, limit, step_gain=nxt.gain, **kw)
+    prop.extra["policy"] = nxt.to_json()
+    return prop

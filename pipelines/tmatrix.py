@@ -19,9 +19,9 @@ import numpy as np
 from hhcctl.atomic_files import file_sha256, json_safe, write_json_atomic
 from hhcctl.controls import control_labels
 from hhcctl.input_files import is_finite_number, load_json
-from hhcctl.errors import FormatError
+from hhcctl.errors import FormatError, RefusedError
 
-__all__ = ["TMatrix", "Observability", "observability", "FORMAT", "VERSION", "RANK_SNR"]
+__all__ = ["TMatrix", "Observability", "observability", "noise_variance", "FORMAT", "VERSION", "RANK_SNR"]
 
 #: A direction of T is observable when its gain is this many times the noise of its
 #: estimate (docs/controller.md, "Rank rule")
@@ -449,3 +449,26 @@ class TMatrix:
         tm = cls.from_json(doc, str(path))
         tm.sha256 = hashlib.sha256(data).hexdigest()
         return tm
+
+
+def noise_variance(tm: "TMatrix") -> np.ndarray:
+    """T's recording-to-recording noise variance per row, which the update and the
+    divergence guard judge a step against.
+
+    Raises
+    ------
+    RefusedError
+        T has none (its points fit it exactly: n + 1 points for n controls and the
+        intercept leave no degree of freedom to measure the noise).
+    """
+    m = len(tm.rows)
+    nv = None if tm.noise_var is None else np.asarray(tm.noise_var, float)
+    if nv is None or nv.shape != (m,) or not np.all(np.isfinite(nv)):
+        n = len(tm.control_labels)
+        used = int(tm.quality.get("points_used", 0) or 0)
+        had = f" from {used} points" if used else ""
+        raise RefusedError(f"T has no finite noise variance per row: identified{had} for {n} "
+                           f"controls and the intercept, nothing is left to measure the "
+                           f"noise that the T update and the divergence guard judge a step "
+                           f"against; identify from at least {n + 2} points", tm.path)
+    return nv

@@ -86,8 +86,9 @@ def identify_cmd(files, campaign, test_points, mode, prior, base, signals, hub, 
     from hhcctl.pipelines.identification import default_signals, identify, update_tmatrix
 
     if prior is not None:
-        if not files:
-            raise InputError("--prior needs the new recordings FILES")
+        if not files and base is None:
+            raise InputError("--prior needs the new recordings FILES (or --base alone to "
+                             "anchor T on a new rotor)")
         tm = update_tmatrix(prior, list(files), base=base, forgetting=forgetting,
                             rls_form=rls_form,
                             defaults=load_defaults(config))

@@ -36,6 +36,9 @@ __all__ = ["solve_cmd"]
 @click.option("--allow-unsteady", is_flag=True, help="Propose from an unsteady recording.")
 @click.option("--rank-snr", type=FiniteFloat(0.0, 1e3), default=None,
               help="Rank rule: use directions of T with gain >= this x their noise (default 3; 0: all).")
+@click.option("--step-gain", type=FiniteFloat(0.0, 1.0, min_open=True), default=None,
+              help="Aim to remove this fraction of the loads (default: the step policy's "
+                   "gain from T's update history, docs/loop.md).")
 @settle_option
 @config_option
 @json_option
@@ -44,32 +47,36 @@ __all__ = ["solve_cmd"]
                    "[env HHCCTL_KEY, hhcctl.toml].")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True)
 def solve_cmd(current, tmatrix, limit, thrust, thrust_compensation, constraint, form,
-              max_step, min_adjust, w_gamma, w_dgamma, solver, allow_unsteady, rank_snr, settle,
-              config, as_json, key_path, output):
+              max_step, min_adjust, w_gamma, w_dgamma, solver, allow_unsteady, rank_snr,
+              step_gain, settle, config, as_json, key_path, output):
     """Compute the next proposal from T and the CURRENT recording (.tdx or .mcap).
 
-    The proposal is signed with the rig key (HMAC-SHA256): only a key holder can make a
-    proposal that push and the loop accept.
+    The step policy (the loop's divergence guard) decides from T's update history: the
+    step's gain, the revert to the best controls recorded after a step that raised the
+    loads, or a refusal (exit 1) after a second one. The proposal is signed with the rig
+    key (HMAC-SHA256): only a key holder can make a proposal that push and the loop accept.
     """
     from hhcctl.hil.keys import load_key
     from hhcctl.pipelines.defaults import load_defaults
-    from hhcctl.pipelines.proposal import propose
+    from hhcctl.pipelines.proposal import propose_next
 
     rs = require_rig(key_path=key_path, limit=limit,
                      need=("key",) if limit is not None else ("key", "limit_deg"))
     key = load_key(rs.key)  # before any work: a bad key is bad input
     limit = rs.limit_deg if limit is None else limit
-    p = propose(tmatrix, current, limit, thrust=thrust,
-                thrust_compensation=thrust_compensation, constraint=constraint, form=form,
-                max_step=max_step, min_adjust=min_adjust, solver=solver, w_gamma=w_gamma,
-                w_dgamma=w_dgamma, defaults=load_defaults(config),
-                allow_unsteady=allow_unsteady, settle=settle, rank_snr=rank_snr)
+    p = propose_next(tmatrix, current, limit, step_gain=step_gain, thrust=thrust,
+                     thrust_compensation=thrust_compensation, constraint=constraint, form=form,
+                     max_step=max_step, min_adjust=min_adjust, solver=solver,
+                     w_gamma=w_gamma, w_dgamma=w_dgamma, defaults=load_defaults(config),
+                     allow_unsteady=allow_unsteady, settle=settle, rank_snr=rank_snr)
     p.write(output, key=key)
     if as_json:
         from pathlib import Path
 
         echo_json(p.to_json(relative_to=Path(output).absolute().parent, key=key))
     else:
+        pol = p.extra.get("policy") or {}
+        click.echo(f"Step policy: {pol.get('rule')}: {pol.get('reason')}")
         click.echo(text.describe_proposal(p))
         click.echo(f"written {output}")
 

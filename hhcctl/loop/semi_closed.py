@@ -1018,21 +1018,27 @@ class _GuardRun:
 
     def judge(self, k: int, before: Path, after: Path):
         """Judge step k against the T updated with it (has it learnt what the step did?)."""
-        from hhcctl.loop.guard import Decision, judge
+        from hhcctl.loop.guard import Decision, StepPolicy, judge
         from hhcctl.pipelines.tmatrix import TMatrix
 
         old = self.run.find("guard", step=k)
         if old is not None:                   # resumed after the decision was journaled
             return Decision(**old["decision"])
         tm = TMatrix.read(_current_t(self.run))
-        Fb, Fa = _loads(tm, before), _loads(tm, after)
-        gb, ga = (np.array(_gamma_from(_entry_of(self.run, p)["controls"], self.run.s.mode))
-                  for p in (before, after))
-        F_pred = Fb + tm.observability().truncate(tm.active) @ (ga - gb)
         best = self.state.best_norm
-        d = judge(self.state, self.settings, gamma_after=ga, norm_before=self.norm(before),
-                  norm_after=self.norm(after), F_before=Fb, F_pred=F_pred, F_after=Fa,
-                  allowance=self.allowance)
+        pol = StepPolicy.from_tmatrix(tm, self.settings) if self.run.s.update_tmatrix else None
+        if pol is not None and pol.last is not None and pol.steps:
+            # the step policy's state, rebuilt from T's update history: what `solve` on
+            # this T decides too
+            d, self.state = pol.last, pol.state
+        else:
+            Fb, Fa = _loads(tm, before), _loads(tm, after)
+            gb, ga = (np.array(_gamma_from(_entry_of(self.run, p)["controls"], self.run.s.mode))
+                      for p in (before, after))
+            F_pred = Fb + tm.observability().truncate(tm.active) @ (ga - gb)
+            d = judge(self.state, self.settings, gamma_after=ga, norm_before=self.norm(before),
+                      norm_after=self.norm(after), F_before=Fb, F_pred=F_pred, F_after=Fa,
+                      allowance=self.allowance)
         if self.state.best_norm < best:
             self.best_path = str(Path(after).relative_to(self.run.wd))
         self.run.log("guard", step=k, decision=_plain(asdict(d)), state=self.state.to_json(),
