@@ -33,7 +33,8 @@ import numpy as np
 from hhcctl.errors import InputError
 from hhcctl.formats.opening import open_recording
 from hhcctl.formats.recording import Recording
-from hhcctl.pipelines.harmonics import block_coefficients, check_orders, tone_leakage
+from hhcctl.pipelines.harmonics import (DFT_MAX_ORDERS, check_orders, dft_matrix,
+                                        revolution_coefficients, tone_leakage)
 from hhcctl.pipelines import stationarity
 
 __all__ = ["analyze", "AnalysisResult", "HarmonicStats", "Interference", "steady_verdict",
@@ -347,7 +348,7 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     """Analysis defaults (documented in docs/analysis.md)."""
 
     #: Bytes of float64 samples per chunk read from the file.
-    ANALYSIS_CHUNK_BYTES = 16 * 1024 * 1024
+    ANALYSIS_CHUNK_BYTES = 8 * 1024 * 1024
     #: Revolutions used for the interference search (a run of consecutive ones).
     INTERFERENCE_MAX_REVS = 64
     #: Revolutions of the local synchronous average removed before the search (0: the
@@ -370,6 +371,8 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     MAINS_MAX_REVS = 256
     #: Family-wise rate of the known-line test per recording.
     INTERFERENCE_ALPHA = 0.01
+    #: Bytes of float64 samples of the interference run read per block of channels.
+    INTERFERENCE_BLOCK_BYTES = 32 * 1024 * 1024
 
 
 def overall_steady(steady_ok, harmonics, revolutions_used: int, *, settled: bool = True,
@@ -591,20 +594,26 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     if used.size == 0:
         raise InputError(f"every selected revolution is excluded ({excluded})", rec.path)
 
-    # Per-revolution coefficients of the read channels, chunk by chunk.
+    # Per-revolution coefficients of the read channels, chunk by chunk: one pass over
+    # the file, memory bounded by a chunk whatever the length.
     chunk = chunk_revs or defaults.ANALYSIS_CHUNK_BYTES // max(1, 8 * S * len(ch_idx))
+    chunk = max(1, chunk)
     scale = rec.scale[ch_idx]
     offset = rec.offset[ch_idx]
     K = len(orders)
     cs = np.empty((used.size, K, len(ch_idx)))
     ss = np.empty_like(cs)
     zero = np.asarray(orders) == 0
-    for start in range(0, used.size, max(1, chunk)):
+    matrix = dft_matrix(S, orders) if K <= DFT_MAX_ORDERS else None
+    every = ch_idx == list(range(len(names)))
+    for start in range(0, used.size, chunk):
         pos = used[start:start + chunk]
-        counts = rec.source.read(pos)[:, :, ch_idx]
-        c, s = block_coefficients(counts.astype(np.float64), orders)
-        c *= scale
-        s *= scale
+        counts = rec.source.read(pos)
+        if not every:
+            counts = counts[:, :, ch_idx]
+        c, s = revolution_coefficients(counts, orders, matrix)
+        c = c * scale
+        s = s * scale
         c[:, zero, :] += offset
         cs[start:start + len(pos)] = c
         ss[start:start + len(pos)] = s
@@ -655,9 +664,7 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     tones, line_tests = [], []
     if interference:
         chans = [n for n in read if n in wanted] or read
-        tones = _find_interference(rec, used, chans, orders, rotor_hz)
-        more, line_tests = _mains_lines(rec, used, chans, orders, rotor_hz, tones)
-        tones += more
+        tones, line_tests = _interference(rec, used, chans, orders, rotor_hz)
 
     d = rec.damage
     return AnalysisResult(
@@ -694,30 +701,120 @@ def _contiguous_run(rec: Recording, used: np.ndarray, max_revs: int) -> np.ndarr
     return used[a:min(b, a + max_revs)]
 
 
-def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list[Interference]:
+def _interference(rec: Recording, used, channels, orders, rotor_hz):
+    """Both interference searches from one read of one run of consecutive revolutions.
+
+    The longest run of consecutive used revolutions (at most ``MAINS_MAX_REVS``) is read
+    once, a block of channels at a time (memory bounded by ``INTERFERENCE_BLOCK_BYTES``
+    whatever the channel count): its first ``INTERFERENCE_MAX_REVS`` revolutions feed the
+    spectral search (:func:`_spectral_tones`), and the per-revolution spectra of the few
+    orders around the known lines, one DFT-matrix product, feed :func:`_mains_lines`.
+
+    Returns
+    -------
+    tones : list of Interference
+    line_tests : list of dict
+    """
+    run = _contiguous_run(rec, used, max(defaults.MAINS_MAX_REVS,
+                                         defaults.INTERFERENCE_MAX_REVS))
+    S = rec.samples_per_rev
+    r_spec = min(run.size, defaults.INTERFERENCE_MAX_REVS)
+    r_line = min(run.size, defaults.MAINS_MAX_REVS)
+    lines = _mains_frequencies(rotor_hz, r_line, S)
+    do_spec = r_spec >= defaults.INTERFERENCE_MIN_REVS
+    do_lines = r_line >= 2 * defaults.INTERFERENCE_MIN_REVS and bool(lines)
+    if not (do_spec or do_lines):
+        return [], []
+    grid = _line_grid(rotor_hz, r_line)
+    line_orders = sorted({n for f in lines for df in grid
+                          for n in _near_orders((f + df) / rotor_hz, S)}) if do_lines else []
+    col = {n: i for i, n in enumerate(line_orders)}
+    idx = rec.channel_indices(channels)
+    scale, offset = rec.scale[idx], rec.offset[idx]
+    C = len(channels)
+    per_block = max(1, defaults.INTERFERENCE_BLOCK_BYTES // (8 * max(run.size, 1) * S))
+    X = np.zeros((r_line, len(line_orders), C), complex) if do_lines else None
+    spectral = []  # (channel index, f_rev, amp, phase, snr_db, spectrum near f)
+    for a in range(0, C, per_block):
+        b = min(C, a + per_block)
+        counts = rec.counts(run[:max(r_spec, r_line)], channels[a:b])
+        if do_spec:
+            x = counts[:r_spec].astype(np.float64)
+            x *= scale[a:b]
+            x += offset[a:b]
+            for li, f_rev, amp, phase, snr in _spectral_tones(x):
+                ci = a + li
+                near = _near_orders(f_rev, S)
+                Xn = _order_spectra(counts[:r_line, :, li:li + 1], near,
+                                    scale[ci:ci + 1], offset[ci:ci + 1]) if do_lines else None
+                spectral.append((ci, f_rev, amp, phase, snr, Xn))
+        if do_lines:
+            X[:, :, a:b] = _order_spectra(counts[:r_line], line_orders, scale[a:b], offset[a:b])
+    spectral.sort(key=lambda t: t[0])  # channel order, as the search runs channel by channel
+    tones = [_tone_entry(rec, used, run, channels[ci], f_rev, amp, phase, orders, rotor_hz, snr)
+             for ci, f_rev, amp, phase, snr, _ in spectral]
+    if not do_lines:
+        return tones, []
+    more, tests = _mains_lines(rec, used, run[:r_line], channels, orders, rotor_hz,
+                               spectral, X, col, lines, grid)
+    return tones + more, tests
+
+
+def _order_spectra(counts: np.ndarray, near, scale, offset) -> np.ndarray:
+    """``numpy.fft.rfft`` of each revolution's physical samples at the orders ``near`` only.
+
+    Parameters
+    ----------
+    counts : ndarray, shape (R, S, C)
+    near : sequence of int
+    scale, offset : ndarray, shape (C,)
+
+    Returns
+    -------
+    ndarray, complex, shape (R, len(near), C)
+    """
+    S = counts.shape[1]
+    K = len(near)
+    cs = np.matmul(dft_matrix(S, near), counts.astype(np.float64))     # (R, 2K, C)
+    gain = np.where(np.asarray(near) == 0, 1.0 / S, 2.0 / S)[None, :, None]
+    Xc = cs[:, :K] * (scale / gain)
+    Xc[:, np.asarray(near) == 0] += offset * S
+    return Xc - 1j * (cs[:, K:] * (scale / gain))
+
+
+def _spectral_tones(x: np.ndarray) -> list[tuple]:
     """Non-synchronous tones on each channel, from the residual after the orders are gone.
 
     Within one revolution every signal is a sum of orders, so a tone that is not a rotor
     order can only be seen across revolutions: over a run of consecutive revolutions the
     synchronous average (every order, at every sample) is removed and the residual's
-    spectrum searched for peaks well above its median level.
+    spectrum (one long Hann-windowed rfft per channel) searched for peaks well above its
+    median level. Amplitude, phase and the coherence over the run's parts come from the
+    2 x 2 normal equations of each candidate's cosine/sine basis, summed per part in one
+    pass (the basis is orthogonal to within a bin's leakage, so this is the least-squares
+    fit to rounding).
+
+    Parameters
+    ----------
+    x : ndarray, shape (R, S, C)
+        Physical samples of R consecutive revolutions.
+
+    Returns
+    -------
+    list of (channel, f_rev, amp, phase, snr_db)
+        The tone is ``amp cos(2 pi f_rev t + phase)``, t in revolutions from the run's start.
     """
-    run = _contiguous_run(rec, used, defaults.INTERFERENCE_MAX_REVS)
-    R = run.size
-    if R < defaults.INTERFERENCE_MIN_REVS:
-        return []
-    S = rec.samples_per_rev
-    idx = rec.channel_indices(channels)
-    raw = rec.physical(run, channels)  # (R, S, C)
-    x = _remove_orders(raw)
-    flat = x.reshape(R * S, len(idx))
+    R, S, C = x.shape
     N = R * S
+    flat = _remove_orders(x).reshape(N, C)
     win = np.hanning(N)
-    spec = np.fft.rfft(flat * win[:, None], axis=0)
-    power = np.abs(spec) ** 2
+    power = np.abs(np.fft.rfft(flat * win[:, None], axis=0)) ** 2
+    t = np.arange(N) / S
+    parts = np.array_split(np.arange(N), defaults.INTERFERENCE_SEGMENTS)
+    starts = np.array([g[0] for g in parts])
     out = []
-    for ci, name in enumerate(channels):
-        p = power[:, ci].copy()
+    for ci in range(C):
+        p = power[:, ci]
         # Bins at whole orders are zero by construction; keep them out of the floor.
         p_orders = np.zeros(p.size, bool)
         p_orders[::R] = True
@@ -735,7 +832,7 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
         cand = cand[np.argsort(p[cand])[::-1]][:defaults.INTERFERENCE_MAX_TONES * 4]
         taken: list[int] = []
         for b in cand:
-            if any(abs(int(b) - t) < 4 for t in taken):
+            if any(abs(int(b) - t_) < 4 for t_ in taken):
                 continue
             if len(taken) >= defaults.INTERFERENCE_MAX_TONES:
                 break
@@ -756,25 +853,26 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
             fbin = b + float(np.clip(delta, -0.5, 0.5))
             f_rev = fbin / R  # cycles per revolution: N samples span R revolutions
             # Least-squares amplitude and phase at that frequency (exact for a pure tone).
-            t = np.arange(N) / S
-            basis = np.stack([np.cos(2 * np.pi * f_rev * t), np.sin(2 * np.pi * f_rev * t)], 1)
             # The residual had its synchronous average removed: remove it from the basis
             # too, so the fit is exact rather than short by the tone's own average.
+            basis = np.stack([np.cos(2 * np.pi * f_rev * t), np.sin(2 * np.pi * f_rev * t)], 1)
             basis = _remove_orders(basis.reshape(R, S, 2)).reshape(N, 2)
-            coef, *_ = np.linalg.lstsq(basis, flat[:, ci], rcond=None)
+            y = flat[:, ci]
+            # Normal equations of each part (B_g' B_g, B_g' y_g); the whole run's are their sum.
+            bb = np.add.reduceat(basis[:, :, None] * basis[:, None, :], starts, axis=0)
+            by = np.add.reduceat(basis * y[:, None], starts, axis=0)
+            coef = np.linalg.solve(bb.sum(axis=0), by.sum(axis=0))
             # A line is coherent: every quarter of the run sees the same amplitude and
             # phase. Random modulation of the orders (recirculation) is not, however sharp
             # its periodogram peaks look.
-            seg = np.array_split(np.arange(N), defaults.INTERFERENCE_SEGMENTS)
-            z = np.array([np.linalg.lstsq(basis[g], flat[g, ci], rcond=None)[0] @ [1, -1j]
-                          for g in seg])
+            zc = np.linalg.solve(bb, by[..., None])[..., 0]
+            z = zc[:, 0] - 1j * zc[:, 1]
             zm = z.mean()
             if np.abs(z - zm).max() > defaults.INTERFERENCE_COHERENCE * abs(zm):
                 continue
             amp = float(np.hypot(*coef))
             phase = float(np.arctan2(-coef[1], coef[0]))
-            out.append(_tone_entry(rec, used, run, name, f_rev, amp, phase, orders, rotor_hz,
-                                   float(10 * np.log10(p[b] / floor))))
+            out.append((ci, f_rev, amp, phase, float(10 * np.log10(p[b] / floor))))
     return out
 
 
@@ -795,6 +893,24 @@ def _tone_entry(rec, used, run, name, f_rev, amp, phase, orders, rotor_hz, snr_d
         error_mean={int(n): float(e) for n, e in zip(orders, err_mean)},
         p_value=float(p_value),
     )
+
+
+def _near_orders(f_rev: float, S: int) -> list[int]:
+    """The four orders around a line at ``f_rev`` that :func:`line_test` fits on."""
+    n0 = int(np.floor(f_rev))
+    return [n for n in range(n0 - 1, n0 + 3) if 0 <= n <= S // 2]
+
+
+def _mains_frequencies(rotor_hz: float, R: int, S: int) -> list[float]:
+    """Known lines (Hz) a run of R revolutions can tell from the orders, below Nyquist."""
+    lines = [f * k for f in defaults.MAINS_HZ for k in range(1, defaults.MAINS_HARMONICS + 1)]
+    return [f for f in lines if abs(f / rotor_hz - round(f / rotor_hz)) * R > 1.0
+            and f / rotor_hz < S / 2 - 2]
+
+
+def _line_grid(rotor_hz: float, R: int) -> np.ndarray:
+    """Frequency offsets (Hz) tried around each known line: +-1 bin in half bins."""
+    return np.arange(-2, 3) * (rotor_hz / R / 2.0)
 
 
 def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=()):
@@ -818,8 +934,9 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
 
     Parameters
     ----------
-    X : ndarray, shape (R, S // 2 + 1, C)
-        ``numpy.fft.rfft`` over each revolution of R consecutive revolutions.
+    X : ndarray, shape (R, M, C)
+        ``numpy.fft.rfft`` over each revolution of R consecutive revolutions, at least
+        its first ``floor(f_rev) + 3`` orders (M = S // 2 + 1 for the whole spectrum).
     S : int
         Samples per revolution.
     f_rev : float
@@ -835,14 +952,17 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
         Amplitude (unit of x), phase (the tone is ``amp cos(theta + phase)``) and the
         p-value of "no line".
     """
+    near = _near_orders(f_rev, S)
+    return _line_test_near(X[:, near, :], near, S, f_rev, phases, known)
+
+
+def _line_test_near(Xn: np.ndarray, near, S: int, f_rev: float, phases: np.ndarray,
+                    known=()):
+    """:func:`line_test` on the spectra ``Xn`` (R, 4, C) of the orders ``near`` only."""
     from scipy.special import fdtrc
 
-    R, C = X.shape[0], X.shape[2]
-    n0 = int(np.floor(f_rev))
-    near = [n for n in range(n0 - 1, n0 + 3) if 0 <= n <= S // 2]
     gain = np.where(np.asarray(near) == 0, 1.0 / S, 2.0 / S)[None, :, None]
-    Xn = X[:, near, :]
-    y = np.concatenate([Xn.real * gain, -Xn.imag * gain], axis=1)         # (R, 2K, C)
+    y = np.concatenate([Xn.real * gain, -Xn.imag * gain], axis=1)        # (R, 2K, C)
 
     def unit(f, ph):
         g1 = np.concatenate(_leak_at(f, near, S, 1.0, ph), axis=1)          # (R, 2K)
@@ -851,28 +971,36 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
 
     for f_k, amp_k, ph_k, phases_k in known:
         Gk = unit(f_k, phases_k)
-        y = y - np.einsum("rjp,cp->rjc", Gk, np.stack([amp_k * np.cos(ph_k),
-                                                          amp_k * np.sin(ph_k)], -1))
+        y = y - Gk @ np.stack([amp_k * np.cos(ph_k), amp_k * np.sin(ph_k)])
     G = unit(f_rev, phases)
     dy, dG = np.diff(y, axis=0), np.diff(G, axis=0)
-    w = 1.0 / np.maximum(dy.var(axis=0), np.finfo(float).tiny)             # (2K, C)
+    # Weights: 1 / the increments' variance, floored at the rounding of the channel's own
+    # scale, so a noise-free recording (identical revolutions: no increments at all) gets
+    # large but finite weights whose sums cannot overflow.
+    rms = np.sqrt((y * y).mean(axis=(0, 1)))                                # (C,)
+    w = 1.0 / np.maximum(dy.var(axis=0), np.maximum((1e-12 * rms) ** 2, 1e-300))  # (2K, C)
     live = np.abs(dG).sum(axis=(0, 2)) > 1e-12                             # orders it reaches
     w = w * live[:, None]
-    A = np.einsum("rjp,rjq,jc->cpq", dG, dG, w)
-    b = np.einsum("rjp,rjc,jc->cp", dG, dy, w)
-    beta = np.einsum("cpq,cq->cp", np.linalg.pinv(A), b)                   # (C, 2)
-    resid = dy - np.einsum("rjp,cp->rjc", dG, beta)
-    # Sandwich covariance with one score per revolution: the orders of one transducer
-    # share the hub's wander (a Z reading's n/rev holds hub n and n +- 1/rev), so the
-    # series of a revolution are not independent observations; the revolutions' scores
-    # are nearly so after differencing, and their own correlation time is allowed for.
-    u = np.einsum("rjp,rjc,jc->rcp", dG, resid, w)                       # (R-1, C, 2)
-    n = u.shape[0]
-    tau = stationarity.autocorrelation_time(u - u.mean(axis=0), pool_axes=0)
-    tau = tau.max(axis=-1)                                                # (C,)
-    B = np.einsum("rcp,rcq->cpq", u, u) * (n / max(n - 2, 1)) * tau[:, None, None]
+    # The weighted normal equations as batched products (per series j, then weighted
+    # sums over j): A[c] = sum_j w_jc dG_j' dG_j, b[c] = sum_j w_jc dG_j' dy_jc.
+    dGt = dG.transpose(1, 2, 0)                                            # (2K, 2, R-1)
+    A = np.tensordot(w, dGt @ dGt.transpose(0, 2, 1), axes=(0, 0))         # (C, 2, 2)
+    b = ((dGt @ dy.transpose(1, 0, 2)) * w[:, None, :]).sum(axis=0).T      # (C, 2)
     with np.errstate(over="ignore", divide="ignore", invalid="ignore", under="ignore"):
         Ai = np.linalg.pinv(A)
+        beta = (Ai @ b[..., None])[..., 0]                                  # (C, 2)
+        resid = dy - dG @ beta.T
+        # Sandwich covariance with one score per revolution: the orders of one transducer
+        # share the hub's wander (a Z reading's n/rev holds hub n and n +- 1/rev), so the
+        # series of a revolution are not independent observations; the revolutions'
+        # scores are nearly so after differencing, and their own correlation time is
+        # allowed for.
+        u = (dG.transpose(0, 2, 1) @ (resid * w)).transpose(0, 2, 1)     # (R-1, C, 2)
+        n = u.shape[0]
+        tau = stationarity.autocorrelation_time(u - u.mean(axis=0), pool_axes=0)
+        tau = tau.max(axis=-1)                                            # (C,)
+        ut = u.transpose(1, 2, 0)                                         # (C, 2, R-1)
+        B = (ut @ ut.transpose(0, 2, 1)) * (n / max(n - 2, 1)) * tau[:, None, None]
         cov = Ai @ B @ Ai
         # Noise-free input: a floor far below any real line (rounding of the fit itself),
         # so an exact zero is no line and an exact line is very significant.
@@ -886,7 +1014,7 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
     return amp, phase, p
 
 
-def _mains_lines(rec, used, channels, orders, rotor_hz, found):
+def _mains_lines(rec, used, run, channels, orders, rotor_hz, spectral, X, col, lines, grid):
     """Known lines (mains and its harmonics) tested where the blind search may not see them.
 
     Under recirculation the sidebands of a wandering order can be as strong as a tone
@@ -897,6 +1025,19 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
     Lines are taken strongest first, each found one subtracted before the rest are tested
     (aliases); tones of the spectral search are subtracted from the start.
 
+    Parameters
+    ----------
+    run : ndarray
+        Positions of the run's R consecutive revolutions.
+    spectral : list of (channel index, f_rev, amp, phase, snr_db, spectra near f_rev)
+        The spectral search's tones, with that channel's (R, 4, 1) order spectra.
+    X : ndarray, complex, shape (R, len(col), C)
+        Order spectra of every channel at the orders ``col`` maps to its columns.
+    lines : list of float
+        The known lines to test (Hz).
+    grid : ndarray
+        Frequency offsets tried around each (Hz).
+
     Returns
     -------
     tones : list of Interference
@@ -904,31 +1045,26 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
     tests : list of dict
         Each line's test at its nominal frequency (p-value and amplitude per channel).
     """
-    run = _contiguous_run(rec, used, defaults.MAINS_MAX_REVS)
     R, S = run.size, rec.samples_per_rev
     out, tests = [], []
-    if R < 2 * defaults.INTERFERENCE_MIN_REVS:
-        return out, tests
     C = len(channels)
-    step = rotor_hz / R / 2.0                  # half a bin of the run
-    grid = np.arange(-2, 3) * step
-    lines = [f * k for f in defaults.MAINS_HZ for k in range(1, defaults.MAINS_HARMONICS + 1)]
-    lines = [f for f in lines if abs(f / rotor_hz - round(f / rotor_hz)) * R > 1.0
-             and f / rotor_hz < S / 2 - 2]
-    if not lines:
-        return out, tests
-    X = np.fft.rfft(rec.physical(run, channels), axis=1)
     crit = defaults.INTERFERENCE_ALPHA / (len(lines) * grid.size * C)
     ri = rec.rev_index[run].astype(float) - float(rec.rev_index[run[0]])
     known = []
-    for tn in found:
+    for ci, f_tone, amp_tone, _, _, Xn in spectral:
         a = np.zeros(C)
         ph = np.zeros(C)
-        a[channels.index(tn.channel)] = tn.amplitude
+        a[ci] = amp_tone
         # found tones carry their phase in the errors only: refit it here (one channel)
-        amp_, ph_, _ = line_test(X, S, tn.freq_per_rev, 2 * np.pi * tn.freq_per_rev * ri)
-        ph[channels.index(tn.channel)] = ph_[channels.index(tn.channel)]
-        known.append((tn.freq_per_rev, a, ph, 2 * np.pi * tn.freq_per_rev * ri))
+        phases = 2 * np.pi * f_tone * ri
+        ph[ci] = _line_test_near(Xn, _near_orders(f_tone, S), S, f_tone, phases)[1][0]
+        known.append((f_tone, a, ph, phases))
+
+    def test(f_rev):
+        near = _near_orders(f_rev, S)
+        return _line_test_near(X[:, [col[n] for n in near], :], near, S, f_rev,
+                               2 * np.pi * f_rev * ri, known)
+
     remaining = list(lines)
     while remaining:
         results = {}
@@ -936,7 +1072,7 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
             best = None
             for df in grid:
                 f_rev = (f_hz + df) / rotor_hz
-                amp, ph, p = line_test(X, S, f_rev, 2 * np.pi * f_rev * ri, known)
+                amp, ph, p = test(f_rev)
                 if best is None:
                     best = [np.full(C, f_rev), amp, ph, p]
                 better = p < best[3]
@@ -967,7 +1103,7 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
             a[ci], ph[ci] = best[1][ci], best[2][ci]
             known.append((f_rev, a, ph, 2 * np.pi * f_rev * ri))
             name = channels[ci]
-            if any(t.channel == name and abs(t.freq_per_rev - f_rev) * R < 2.0 for t in found):
+            if any(channels[t[0]] == name and abs(t[1] - f_rev) * R < 2.0 for t in spectral):
                 continue  # the spectral search has it already (and a sharper fit)
             out.append(_tone_entry(rec, used, run, name, f_rev, float(best[1][ci]),
                                    float(best[2][ci]), orders, rotor_hz, float("nan"),

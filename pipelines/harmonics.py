@@ -17,7 +17,14 @@ import numpy as np
 
 from hhcctl.errors import InputError
 
-__all__ = ["block_coefficients", "recursive_coefficients", "check_orders", "tone_leakage"]
+__all__ = ["block_coefficients", "revolution_coefficients", "dft_matrix", "recursive_coefficients",
+           "check_orders", "tone_leakage", "DFT_MAX_ORDERS"]
+
+#: Up to this many orders the coefficients come from a product with the (2K x S) DFT
+#: matrix (2K multiply-adds per sample, in BLAS); above it one real FFT per revolution
+#: is cheaper (about 5 log2 S operations per sample, whatever K). Measured crossover on
+#: the 2-core machine at S = 2048: about 40 orders (docs/analysis.md).
+DFT_MAX_ORDERS = 32
 
 
 def check_orders(harmonics, samples_per_rev: int | None = None) -> list[int]:
@@ -82,6 +89,65 @@ def block_coefficients(x: np.ndarray, harmonics) -> tuple[np.ndarray, np.ndarray
     c = X.real * gain
     s = -X.imag * gain
     return c, s
+
+
+def dft_matrix(samples_per_rev: int, harmonics) -> np.ndarray:
+    """The rows that turn one revolution's S samples into its coefficients.
+
+    Parameters
+    ----------
+    samples_per_rev : int
+        S.
+    harmonics : sequence of int
+        The K orders n.
+
+    Returns
+    -------
+    ndarray, shape (2K, S), float64
+        Row k is ``g_n cos(n psi_j)``, row K + k is ``g_n sin(n psi_j)`` with
+        ``g_0 = 1/S``, ``g_n = 2/S`` (conventions.md), so that ``W @ x`` of a revolution's
+        samples x (S, C) stacks ``x_nc`` over ``x_ns``. The angle ``n j`` is reduced
+        modulo S before the cosine, so every entry is the correctly rounded table value.
+    """
+    S = int(samples_per_rev)
+    orders = np.asarray(list(harmonics), dtype=np.int64)
+    phase = 2 * np.pi * (np.outer(orders, np.arange(S)) % S) / S       # (K, S)
+    gain = np.where(orders == 0, 1.0 / S, 2.0 / S)[:, None]
+    return np.concatenate([gain * np.cos(phase), gain * np.sin(phase)], axis=0)
+
+
+def revolution_coefficients(x: np.ndarray, harmonics, matrix: np.ndarray | None = None
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Cosine and sine coefficients of every revolution, float64, by the cheaper method.
+
+    The same numbers as :func:`block_coefficients` (to rounding: both are float64 sums of
+    the same products): for up to ``DFT_MAX_ORDERS`` orders a product with
+    :func:`dft_matrix`, above that one real FFT per revolution.
+
+    Parameters
+    ----------
+    x : ndarray, shape (R, S, C)
+        Samples (int16 counts or physical values); taken as float64.
+    harmonics : sequence of int
+        Orders n.
+    matrix : ndarray, shape (2K, S), optional
+        ``dft_matrix(S, harmonics)``, to build it once for many calls.
+
+    Returns
+    -------
+    c, s : ndarray, shape (R, K, C)
+    """
+    orders = list(harmonics)
+    K = len(orders)
+    if K > DFT_MAX_ORDERS and matrix is None:
+        return block_coefficients(np.asarray(x, dtype=np.float64), orders)
+    if matrix is None:
+        matrix = dft_matrix(x.shape[1], orders)
+    # A (2K x S) @ (S x C) product per revolution; the float64 copy of int16 counts is
+    # exact, and BLAS sums in float64 (float32 would save little here and cost accuracy:
+    # docs/analysis.md gives the measured error).
+    cs = np.matmul(matrix, np.asarray(x, dtype=np.float64))              # (R, 2K, C)
+    return cs[:, :K], cs[:, K:]
 
 
 def recursive_coefficients(x: np.ndarray, harmonics) -> tuple[np.ndarray, np.ndarray]:

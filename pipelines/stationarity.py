@@ -119,16 +119,59 @@ def _detrend(x: np.ndarray) -> np.ndarray:
     return xm - t.reshape((R,) + (1,) * (x.ndim - 1)) * b
 
 
+#: Bytes of complex spectrum per block of series in the FFT autocorrelation (bounds memory
+#: for long recordings: the series are transformed a block of columns at a time).
+_ACF_BLOCK_BYTES = 16 * 1024 * 1024
+
+
+def _fast_len(n: int) -> int:
+    """The smallest 2^a 3^b 5^c >= n (lengths pocketfft transforms fastest)."""
+    best = 1 << max(0, (int(n) - 1).bit_length())
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35
+            while m < n:
+                m *= 2
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
+def _lagged_products(e: np.ndarray, L: int) -> np.ndarray:
+    """sum_t e[t + k] e[t] for k = 1..L along axis 0, shape (L,) + e.shape[1:].
+
+    By FFT (zero-padded to at least R + L, so the circular products are the linear ones),
+    a block of columns at a time: O(R log R) per series instead of O(R L), with memory
+    bounded by ``_ACF_BLOCK_BYTES`` whatever the length.
+    """
+    R = e.shape[0]
+    flat = e.reshape(R, -1)
+    nfft = _fast_len(R + L)
+    out = np.empty((L, flat.shape[1]))
+    step = max(1, _ACF_BLOCK_BYTES // (16 * (nfft // 2 + 1)))
+    for a in range(0, flat.shape[1], step):
+        F = np.fft.rfft(flat[:, a:a + step], n=nfft, axis=0)
+        out[:, a:a + step] = np.fft.irfft(F.real * F.real + F.imag * F.imag, n=nfft,
+                                          axis=0)[1:L + 1]
+    return out.reshape((L,) + e.shape[1:])
+
+
+def _acf_lags(R: int, max_lag: int | None) -> int:
+    L = max_lag if max_lag is not None else max(2, int(defaults.MAX_LAG_FRACTION * R))
+    return min(L, R - 2)
+
+
 def _acf(residuals, max_lag: int | None) -> np.ndarray:
     """Sample autocorrelation at lags 1..L, pooled over the series given, shape (L, ...)."""
     R = residuals[0].shape[0]
-    L = max_lag if max_lag is not None else max(2, int(defaults.MAX_LAG_FRACTION * R))
-    L = min(L, R - 2)
+    L = _acf_lags(R, max_lag)
     den = sum((e * e).sum(axis=0) for e in residuals)
     if L < 1:
-        return np.zeros((0,) + den.shape)
-    rho = np.stack([sum((e[k:] * e[:-k]).sum(axis=0) for e in residuals)
-                    for k in range(1, L + 1)])
+        return np.zeros((0,) + np.shape(den))
+    rho = sum(_lagged_products(e, L) for e in residuals)
     return rho / np.maximum(den, np.finfo(float).tiny)
 
 
@@ -213,13 +256,24 @@ def drift_test(c: np.ndarray, s: np.ndarray, orders) -> DriftTest:
                          np.zeros(shape, bool))
     zero = (np.asarray(orders) == 0)[:, None] & np.ones(shape, bool)
     ec, es = _detrend(c), _detrend(s)
-    own = np.where(zero, autocorrelation_time(ec), autocorrelation_time(ec, es))
+    # The lagged products of each series once; the pair's, the n = 0 series' and the
+    # family's pooled autocorrelations are all ratios of their sums.
+    L = _acf_lags(R, None)
+    tiny = np.finfo(float).tiny
+    dc, ds = (ec * ec).sum(axis=0), (es * es).sum(axis=0)
+    pc, ps = _lagged_products(ec, L), _lagged_products(es, L)
+    own = np.where(zero, _tau_from_acf(pc / np.maximum(dc, tiny), R),
+                   _tau_from_acf((pc + ps) / np.maximum(dc + ds, tiny), R))
     # The family's pooled autocorrelation is far steadier than one pair's: a pair whose
     # own estimate falls below it by chance would claim an effective size it does not
     # have, which is what inflates the extreme tail Holm's procedure lives in.
-    live = (ec * ec).sum(axis=0) > 0
-    pooled = float(autocorrelation_time(np.where(live, ec, 0.0), np.where(live & ~zero, es, 0.0),
-                                        pool=True)) if live.any() else 1.0
+    live = dc > 0
+    if live.any():
+        both = live & ~zero
+        rho = (pc * live + ps * both) / np.maximum(dc * live + ds * both, tiny)
+        pooled = float(_tau_from_acf(rho.reshape(L, -1).mean(axis=1), R))
+    else:
+        pooled = 1.0
     tau = np.maximum(own, pooled)
     ess = R / tau
     t = np.arange(R, dtype=float) - (R - 1) / 2.0
@@ -232,7 +286,6 @@ def drift_test(c: np.ndarray, s: np.ndarray, orders) -> DriftTest:
     scale = np.abs(c).mean(axis=0) + np.abs(s).mean(axis=0)
     # A noise-free (or quantisation-only) series: a slope within rounding is no drift.
     flat = drift <= 1e-9 * (1.0 + scale)
-    tiny = np.finfo(float).tiny
     chi = np.where(zero, bc * bc / np.maximum(vc, tiny),
                    bc * bc / np.maximum(vc, tiny) + bs * bs / np.maximum(vs, tiny))
     chi = np.where(flat, 0.0, chi)

@@ -1,13 +1,18 @@
 """analyze(): window statistics, exclusion, steady verdict, interference, hub loads."""
 
+import json
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hhcctl.errors import InputError
+from hhcctl.formats.opening import open_recording
 from hhcctl.formats.tedas import write_tdx
 from hhcctl.pipelines.analysis import analyze, parse_label, steady_verdict
+from hhcctl.pipelines.analysis import defaults as analysis_defaults
+from hhcctl.pipelines.harmonics import block_coefficients, dft_matrix
 
 from tdx_bytes import header_dict
 
@@ -181,3 +186,86 @@ def test_parse_label(label, out):
 def test_parse_label_rejects(label):
     with pytest.raises(InputError):
         parse_label(label)
+
+
+# -- the DFT-matrix analysis against the previous implementation -------------------------
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "paper-hover-tracking.tdx"
+REFERENCE = Path(__file__).parent / "data" / "analysis_reference.json"
+#: Issue 22's bound on the change of any coefficient, N (or N*m, deg for P1).
+SAME_COEFFICIENTS = 1e-6
+
+
+def _ulps(x) -> float:
+    """A bound of float64 rounding on sums of S products of values of x's size."""
+    return float(np.finfo(float).eps * np.abs(x).max() * 2048)
+
+
+@pytest.mark.parametrize("case", ["default", "hub_0_8"])
+def test_coefficients_equal_the_previous_implementation_on_the_sample(case):
+    ref = json.loads(REFERENCE.read_text())["cases"][case]
+    res = analyze(SAMPLE, **ref["kwargs"])
+    assert res.signals == ref["signals"] and res.harmonics == ref["harmonics"]
+    for part in ("c", "s"):
+        old = np.asarray(ref[part])
+        assert np.abs(getattr(res, part) - old).max() <= SAME_COEFFICIENTS
+    # the verdict and the known-line tests are the same statistics of the same numbers
+    np.testing.assert_array_equal(res.steady_ok, np.asarray(ref["steady_ok"]))
+    np.testing.assert_allclose(res.p_value, np.asarray(ref["p_value"]), rtol=1e-9, atol=1e-12)
+    assert [t["freq_hz"] for t in res.line_tests] == [t["freq_hz"] for t in ref["line_tests"]]
+    for new, old in zip(res.line_tests, ref["line_tests"]):
+        for ch, p in old["p_value"].items():
+            assert new["p_value"][ch] == pytest.approx(p, rel=1e-9, abs=1e-12)
+        for ch, a in old["amplitude"].items():
+            assert new["amplitude"][ch] == pytest.approx(a, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("orders", [[0, 1, 2, 3, 4, 5], [1, 4], list(range(0, 200, 3))])
+def test_per_revolution_coefficients_are_the_float64_fft_of_the_physical_samples(orders):
+    # DFT-matrix product (few orders) or FFT (many): the float64 rfft of counts*scale+offset
+    # is the definition (conventions.md); every chunking gives the same numbers.
+    rec = open_recording(SAMPLE)
+    c_ref, s_ref = block_coefficients(rec.physical(), orders)
+    for chunk in (None, 3):
+        res = analyze(SAMPLE, harmonics=orders, settle="none", interference=False,
+                      chunk_revs=chunk)
+        tol = _ulps(rec.physical())
+        assert tol < SAME_COEFFICIENTS
+        np.testing.assert_allclose(res.c, c_ref, rtol=0, atol=tol)
+        np.testing.assert_allclose(res.s, s_ref, rtol=0, atol=tol)
+
+
+def test_dft_matrix_rows_are_the_conventions_sums():
+    S_ = 16
+    psi = 2 * np.pi * np.arange(S_) / S_
+    W = dft_matrix(S_, [0, 3, 7])
+    np.testing.assert_allclose(W[0], np.full(S_, 1 / S_), rtol=1e-15)
+    np.testing.assert_allclose(W[1], 2 / S_ * np.cos(3 * psi), atol=1e-16)
+    np.testing.assert_allclose(W[5], 2 / S_ * np.sin(7 * psi), atol=1e-16)
+    assert not W[3].any()  # sin(0 psi)
+
+
+def test_interference_search_bounds_memory_by_channel_blocks(tmp_path, monkeypatch):
+    # The run is read a block of channels at a time: a block of one channel finds the
+    # same tone as one block of all.
+    rng = np.random.default_rng(4)
+    R = 40
+    psi = 2 * np.pi * np.arange(S) / S
+    x = np.zeros((R, S, 3))
+    x[:, :, :] = (20 * np.cos(psi))[None, :, None]
+    x[:, :, 2] += tone(R, 50 / 17.5, 4.0, 0.4)
+    x += rng.normal(0, 0.3, x.shape)
+    path = make(tmp_path, x)
+    whole = analyze(path, harmonics=[1, 3])
+    monkeypatch.setattr(analysis_defaults, "INTERFERENCE_BLOCK_BYTES", 1)
+    blocked = analyze(path, harmonics=[1, 3])
+    assert [t.channel for t in whole.interference] == ["Z3"]
+    assert [(t.channel, t.freq_per_rev) for t in blocked.interference] == \
+        [(t.channel, t.freq_per_rev) for t in whole.interference]
+    assert blocked.interference[0].amplitude == pytest.approx(whole.interference[0].amplitude,
+                                                              rel=1e-12)
+    # the products are summed in other blocks: equal to rounding of p-values near 1
+    for b, w in zip(blocked.line_tests, whole.line_tests):
+        assert b["freq_hz"] == w["freq_hz"]
+        for ch in w["p_value"]:
+            assert b["p_value"][ch] == pytest.approx(w["p_value"][ch], rel=1e-9)
+            assert b["amplitude"][ch] == pytest.approx(w["amplitude"][ch], rel=1e-9)

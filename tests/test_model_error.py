@@ -32,7 +32,14 @@ def test_plant_response_change_is_rotated_and_scaled_the_baseline_is_not():
     p0 = RotorPlant("paper-hover-tracking")
     p1 = RotorPlant("paper-hover-tracking", model_error=err)
     b0, b1 = p0.steady_harmonics(), p1.steady_harmonics()
-    assert max(abs(b0[k] - b1[k]) for k in b0) < 1e-9
+    # The baseline is re-solved: the inflow iteration stops at a step of 1e-12 (or 1e-13)
+    # on an inflow ratio of about 0.05, a relative 2e-11 of the loads; the error turns
+    # that residual of hub - hub_trim and scales it, moving it by at most (1 + gain) of
+    # itself. So the baseline agrees to 1e-10 of the loads' scale (1500 N: 1.5e-7 N), not
+    # to a bare 1e-9 N, which the machine's rounding already exceeds (1.37e-9 measured).
+    scale = max(abs(v) for v in b0.values())
+    solve_tol = 3 * 2e-11 * scale  # the inflow iteration's stopping step in load units, x3
+    assert max(abs(b0[k] - b1[k]) for k in b0) <= (1 + err.gain) * solve_tol
     c = p0.controls
     c["offsets_deg"] = [0.2, -0.1, 0.0, 0.1]
     a0, a1 = p0.steady_harmonics(c), p1.steady_harmonics(c)
@@ -53,7 +60,9 @@ def test_plant_response_change_is_rotated_and_scaled_the_baseline_is_not():
         np.testing.assert_allclose(fd, J1[:, b], rtol=1e-5, atol=1e-4 * np.abs(J1).max())
     # and it survives the trip to the plant's child process
     back = pickle.loads(pickle.dumps(p1))
-    assert back.steady_harmonics(c)["Z1.1c"] == pytest.approx(a1["Z1.1c"], rel=1e-12)
+    # (solved again in the copy: the same answer to the inflow iteration's stopping step)
+    assert back.steady_harmonics(c)["Z1.1c"] == pytest.approx(a1["Z1.1c"], rel=0,
+                                                              abs=(1 + err.gain) * solve_tol)
 
 
 def test_simulate_options_rotate_the_recorded_response(tmp_path):
