@@ -27,7 +27,9 @@ from hhcctl.errors import InputError
 from hhcctl.formats.daq.azimuth import AzimuthMap
 from hhcctl.formats.daq.channel_map import ChannelSpec, ImportMap, read_map
 from hhcctl.formats.daq.resample import band_limit, resample_channel
-from hhcctl.formats.daq.tacho import HYSTERESIS_FRACTION, clean_pulses, detect_pulses, tacho_levels
+from hhcctl.formats.daq.tacho import (DEFAULT_ROTOR_BAND_HZ, RotorBand, check_noise_floor,
+                                      check_rotor_tacho, clean_pulses, detect_pulses,
+                                      hysteresis, tacho_levels)
 from hhcctl.formats.recording import STATUS_PULSE_INTERPOLATED, STATUS_SPEED_TOLERANCE
 
 __all__ = ["ImportSettings", "ImportResult", "import_recording", "DEFAULT_ROTOR"]
@@ -72,6 +74,9 @@ class ImportSettings:
         Hz, for a CSV without a time column.
     revs_per_chunk : int
         Revolutions resampled and written at a time.
+    rotor_hz : float or None
+        The rotor's nominal speed, Hz (``--rotor-hz``; overrides the map's
+        ``rotor.nominal_hz``): the tacho must show it within the header's tolerance.
     """
 
     tacho: str | None = None
@@ -87,6 +92,7 @@ class ImportSettings:
     time_column: str | None = None
     sample_rate: float | None = None
     revs_per_chunk: int = 128
+    rotor_hz: float | None = None
 
 
 @dataclass
@@ -267,6 +273,14 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
         az = _azimuth(src, tch, chans, opts, imap)
         f = 1.0 / az.revs.period
         rotor = {**DEFAULT_ROTOR, **imap.rotor}
+        if s.rotor_hz is not None:
+            rotor["nominal_hz"] = float(s.rotor_hz)
+        band = _rotor_band(s, imap, rotor)
+        rates = [(c.name, src.timebases[c.timebase].rate_hz) for c in (tch, *chans)]
+        check_rotor_tacho(tch.name, path, f, az.revs.interpolated, band, opts.N,
+                          min(((n, r) for n, r in rates if r), key=lambda x: x[1],
+                              default=(tch.name, np.inf)),
+                          int(rotor["blades"]) + 1)
         rotor.setdefault("nominal_hz", float(np.round(np.median(f), 3)))
         status = _status(az.revs, f, rotor)
         bls = _band_limits(src, chans, opts.S, f)
@@ -275,7 +289,7 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
         t_ref = src.time_span(tch.timebase)[0]
         sha = digest.result()
         header = _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor,
-                         controls, warnings, sha, t_ref)
+                         controls, warnings, sha, t_ref, band)
         overrange = _write(out_path, header, src, az, chans, specs, bls, scaling, status,
                            t_ref, opts.S, max(1, int(s.revs_per_chunk)))
         fmt = src.format
@@ -341,16 +355,16 @@ def _checked_controls(s: ImportSettings, imap: ImportMap) -> dict:
 def _azimuth(src, tch, chans, opts: _TachoOptions, imap: ImportMap) -> _Azimuth:
     """Tacho levels, pulses, their clean-up, the azimuth and the whole revolutions."""
     path, name = src.path, tch.name
-    lo, hi = tacho_levels(src, tch)
+    levels = tacho_levels(src, tch)
+    lo, hi = levels.low, levels.high
     if not hi > lo:
         raise InputError(f"tacho channel {name} is flat ({lo:g}): no pulses", path)
     level = 0.5 * (lo + hi) if opts.level is None else opts.level
     if not lo < level < hi:
         raise InputError(f"tacho level {level:g} is outside the tacho's range "
                          f"{lo:g}..{hi:g} {tch.unit}: no pulses", path)
-    # The Schmitt band must lie inside the swing, or a level set near one rail would
-    # never see the signal leave the band on that side.
-    hyst = min(HYSTERESIS_FRACTION * (hi - lo), 0.5 * (level - lo), 0.5 * (hi - level))
+    check_noise_floor(levels, name, tch.unit, path)
+    hyst = hysteresis(levels, level)
     train = clean_pulses(detect_pulses(src, tch, level, hyst, opts.edge), path, name)
     amap = AzimuthMap(train, opts.N, opts.A)
     spans = [src.time_span(c.timebase) for c in chans]
@@ -370,9 +384,21 @@ def _azimuth(src, tch, chans, opts: _TachoOptions, imap: ImportMap) -> _Azimuth:
             raise InputError(f"tacho channel {name}: every revolution is longer than 4.29 s "
                              "(the format's period_ns limit)", path)
     pulses = {"detected": train.detected, "missing": train.missing, "extra": train.extra,
-              "level": level, "hysteresis": hyst, "low": lo, "high": hi}
+              "level": level, "hysteresis": hyst, "low": lo, "high": hi,
+              "noise_rms": levels.noise_rms}
     return _Azimuth(tacho=name, train=train, amap=amap, revs=revs, too_long=int(too_long.sum()),
                     pulses=pulses)
+
+
+def _rotor_band(s: ImportSettings, imap: ImportMap, rotor: dict) -> RotorBand:
+    """The band the tacho's median speed must lie in: the nominal speed (``--rotor-hz``,
+    else the map's) +- the header's tolerance, else :data:`DEFAULT_ROTOR_BAND_HZ`."""
+    tol = float(rotor["speed_tolerance"])
+    if s.rotor_hz is not None:
+        return RotorBand.around(float(s.rotor_hz), tol, "--rotor-hz")
+    if "nominal_hz" in imap.rotor:
+        return RotorBand.around(float(imap.rotor["nominal_hz"]), tol, "map")
+    return RotorBand(*DEFAULT_ROTOR_BAND_HZ, source="default")
 
 
 def _status(revs, f: np.ndarray, rotor: dict) -> np.ndarray:
@@ -428,7 +454,7 @@ def _scaling(src, chans, specs) -> _Scaling:
 
 
 def _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor, controls,
-            warnings, sha, t_ref) -> dict:
+            warnings, sha, t_ref, band: RotorBand) -> dict:
     header = {
         "format": "tedas-like", "version": 1, "samples_per_rev": opts.S,
         "start_utc": _start_utc(src.start_utc, imap, t_ref, path),
@@ -456,8 +482,13 @@ def _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor, con
                      "map": Path(imap.path).name if imap.path else None,
                      "map_sha256": file_sha256(imap.path) if imap.path else None,
                      "time_column": s.time_column, "sample_rate": s.sample_rate,
-                     "nominal_hz_from": ("map" if "nominal_hz" in imap.rotor
-                                         else "median measured speed")},
+                     "rotor_hz": s.rotor_hz,
+                     "nominal_hz_from": ("--rotor-hz" if s.rotor_hz is not None
+                                         else "map" if "nominal_hz" in imap.rotor
+                                         else "median measured speed"),
+                     "rotor_band_hz": [band.lo_hz, band.hi_hz],
+                     "rotor_band_from": band.source},
+        "tacho": {"low": p["low"], "high": p["high"], "noise_rms": p["noise_rms"]},
         "pulses": {k: p[k] for k in ("detected", "missing", "extra")},
         "band_limit": {sp.name: bl.to_json() for sp, bl in zip(specs, bls)},
         "warnings": warnings,

@@ -23,14 +23,61 @@ import numpy as np
 
 from hhcctl.errors import InputError
 
-__all__ = ["tacho_levels", "EdgeDetector", "PulseTrain", "clean_pulses", "detect_pulses"]
+__all__ = ["tacho_levels", "TachoLevels", "hysteresis", "check_noise_floor", "RotorBand",
+           "check_rotor_tacho", "EdgeDetector", "PulseTrain", "clean_pulses", "detect_pulses"]
 
-#: Default hysteresis: a fraction of the distance between the low and high levels.
+#: Hysteresis floor: a fraction of the distance between the low and high levels.
 HYSTERESIS_FRACTION = 0.1
+#: Hysteresis from the noise: this many noise rms either side of the threshold, so a
+#: sample of noise on a plateau (Gaussian: beyond 4 sigma once in 16 000 samples) does not
+#: leave the plateau's side of the band.
+HYSTERESIS_NOISE_SIGMAS = 4.0
+#: A tacho's low and high levels (0.1 and 99.9 percentiles) must lie at least this many
+#: noise rms apart. Gaussian noise alone spans 6.2 rms between those percentiles; a pulse
+#: of swing A adds A, and the Schmitt band of +-4 rms needs A > 2 x (4 + 4) rms with a
+#: plateau's own +-4 rms kept clear of it: 16 + 6.2, rounded up.
+MIN_SWING_NOISE_RMS = 25.0
+#: Rotor speeds a tacho may show when neither the map nor ``--rotor-hz`` gives a nominal:
+#: full-scale main rotors turn at 3-7 Hz (Bo105 7.0 Hz, CH-53 3.1 Hz), model rotors at
+#: 10-40 Hz (the DLR Bo105 model 17.5 Hz), tail rotors up to about 50 Hz; the format's
+#: ``period_ns`` (a u32) holds revolutions down to 0.23 Hz.
+DEFAULT_ROTOR_BAND_HZ = (0.5, 100.0)
+#: More than this share of revolutions interpolated over missing or spurious pulses is
+#: not a tacho with a few dropouts but a channel that does not pulse once per revolution.
+MAX_FLAGGED_SHARE = 0.25
+#: Largest change of speed from one revolution to the next a rotor can make (a model rotor
+#: running up from 0 to 17.5 Hz in 2 s changes by under 3 % per revolution past 5 Hz).
+MAX_SPEED_STEP = 0.2
+#: The harmonic analysis trusts a source up to 0.45 of its sample rate (resample.py's
+#: PASS_FRACTION): harmonic H needs H / 0.45 source samples per revolution.
+_PASS = 0.45
+#: Sample-to-sample differences used per block for the noise estimate.
+_NOISE_SAMPLES = 1 << 17
 
 
-def tacho_levels(source, ch) -> tuple[float, float]:
-    """Low and high level of a tacho channel (its 0.1 and 99.9 percentiles, over all blocks).
+@dataclass
+class TachoLevels:
+    """What the levels pass over a tacho channel found.
+
+    Attributes
+    ----------
+    low, high : float
+        The 0.1 and 99.9 percentiles, the channel's unit.
+    noise_rms : float
+        Robust noise estimate: ``1.4826 * median |x[i+1] - x[i]| / sqrt(2)`` (the median of
+        the per-block values). The pulse edges are a small share of the differences and
+        do not move the median; a slow signal (a once-per-revolution sine) adds its slope,
+        far below its swing at any DAQ rate.
+    """
+
+    low: float
+    high: float
+    noise_rms: float
+
+
+def tacho_levels(source, ch) -> TachoLevels:
+    """Low and high level of a tacho channel (its 0.1 and 99.9 percentiles, over all
+    blocks) and its noise.
 
     Percentiles per block rather than minimum and maximum, so a single spike does not set
     a level; 0.1 % rather than a wider margin, so a pulse as short as 0.2 % of a
@@ -41,7 +88,7 @@ def tacho_levels(source, ch) -> tuple[float, float]:
     InputError
         A NaN in the channel.
     """
-    lows, highs = [], []
+    lows, highs, noise = [], [], []
     for k in range(source.n_blocks(ch.timebase)):
         v = source.block_values(ch, k)
         if np.isnan(v).any():
@@ -49,7 +96,143 @@ def tacho_levels(source, ch) -> tuple[float, float]:
         lo, hi = np.percentile(v, [0.1, 99.9])
         lows.append(lo)
         highs.append(hi)
-    return float(min(lows)), float(max(highs))
+        if len(v) > 1:
+            d = np.abs(np.diff(v[:_NOISE_SAMPLES + 1]))
+            noise.append(float(np.median(d)) * 1.4826 / np.sqrt(2.0))
+    return TachoLevels(float(min(lows)), float(max(highs)),
+                       float(np.median(noise)) if noise else 0.0)
+
+
+def check_noise_floor(levels: TachoLevels, name: str, unit: str, path: str) -> None:
+    """Refuse a tacho whose levels do not stand clear of its noise.
+
+    Raises
+    ------
+    InputError
+        The levels are less than :data:`MIN_SWING_NOISE_RMS` noise rms apart.
+    """
+    swing = levels.high - levels.low
+    if levels.noise_rms > 0 and swing < MIN_SWING_NOISE_RMS * levels.noise_rms:
+        raise InputError(
+            f"tacho channel {name!r} does not stand clear of its noise: its levels "
+            f"{levels.low:.4g}..{levels.high:.4g} {unit} are {swing / levels.noise_rms:.1f} "
+            f"noise rms apart (noise {levels.noise_rms:.3g} {unit} rms), a tacho's at least "
+            f"{MIN_SWING_NOISE_RMS:g}; this is noise, not pulses: pick the channel "
+            "`hhcctl inspect` marks tacho?", path)
+
+
+def hysteresis(levels: TachoLevels, level: float) -> float:
+    """Half-width of the Schmitt band: 4 noise rms, at least 10 % of the swing, and inside
+    the swing on both sides of ``level`` (a level set near one rail must still see the
+    signal leave the band there)."""
+    lo, hi = levels.low, levels.high
+    h = max(HYSTERESIS_NOISE_SIGMAS * levels.noise_rms, HYSTERESIS_FRACTION * (hi - lo))
+    return min(h, 0.5 * (level - lo), 0.5 * (hi - level))
+
+
+@dataclass
+class RotorBand:
+    """The rotor speeds a tacho may show.
+
+    Attributes
+    ----------
+    lo_hz, hi_hz : float
+        The band.
+    source : str
+        Where it comes from: ``"map"``, ``"--rotor-hz"`` (nominal +- tolerance) or
+        ``"default"`` (:data:`DEFAULT_ROTOR_BAND_HZ`).
+    nominal_hz : float or None
+        The nominal speed the band is built on.
+    """
+
+    lo_hz: float
+    hi_hz: float
+    source: str
+    nominal_hz: float | None = None
+
+    @classmethod
+    def around(cls, nominal_hz: float, tolerance: float, source: str) -> "RotorBand":
+        """``nominal * (1 -+ tolerance)``."""
+        return cls(nominal_hz * (1 - tolerance), nominal_hz * (1 + tolerance), source,
+                   nominal_hz)
+
+    def describe(self) -> str:
+        """``"17.33-17.67 Hz (map rotor.nominal_hz 17.5 +- 1 %)"`` and the like."""
+        band = f"{self.lo_hz:.4g}-{self.hi_hz:.4g} Hz"
+        if self.source == "default":
+            return (f"{band} (the default band for model and full-scale rotors; "
+                    "--rotor-hz or the map's rotor.nominal_hz sets the rotor's own)")
+        what = "map rotor.nominal_hz" if self.source == "map" else "--rotor-hz"
+        tol = (self.hi_hz / self.nominal_hz - 1) * 100
+        return f"{band} ({what} {self.nominal_hz:g} +- {tol:.3g} %)"
+
+
+def check_rotor_tacho(name: str, path: str, speeds_hz: np.ndarray, interpolated: np.ndarray,
+                      band: RotorBand, pulses_per_rev: int, slowest: tuple[str, float],
+                      promised_harmonic: int) -> None:
+    """Refuse a pulse train that is not a rotor's tacho.
+
+    Parameters
+    ----------
+    name, path : str
+        The tacho channel and the file, for the messages.
+    speeds_hz : ndarray
+        Speed of every whole revolution, Hz.
+    interpolated : ndarray of bool
+        Revolutions over missing or spurious pulses.
+    band : RotorBand
+        Where the median speed must lie.
+    pulses_per_rev : int
+        N, for the suggestion of another N.
+    slowest : (str, float)
+        The slowest-sampled channel taking part (tacho included) and its rate, Hz.
+    promised_harmonic : int
+        The highest harmonic every revolution must hold (the b+1/rev of a b-bladed rotor).
+
+    Raises
+    ------
+    InputError
+        The median speed is outside the band; a revolution holds fewer source samples
+        than the promised harmonic needs; more than :data:`MAX_FLAGGED_SHARE` of the
+        revolutions are interpolated.
+    """
+    med = float(np.median(speeds_hz))
+    if not band.lo_hz <= med <= band.hi_hz:
+        hint = "pick the channel `hhcctl inspect` marks tacho?"
+        if band.nominal_hz:
+            m = med * pulses_per_rev / band.nominal_hz
+            if round(m) >= 1 and round(m) != pulses_per_rev and abs(m - round(m)) < 0.05:
+                hint = f"if it pulses {round(m)} times per revolution, try --pulses-per-rev {round(m)}; else " + hint
+            elif abs(med / band.nominal_hz - 1) < 0.3:
+                hint = "if the rotor ran off its nominal speed, give it with --rotor-hz; else " + hint
+        raise InputError(
+            f"tacho channel {name!r} gives a rotor speed of {med:.4g} Hz (median of "
+            f"{len(speeds_hz)} revolutions at {pulses_per_rev} pulse(s)/rev, "
+            f"{float(speeds_hz.min()):.4g}-{float(speeds_hz.max()):.4g} Hz), outside "
+            f"{band.describe()}: {hint}", path)
+    need = int(np.ceil(promised_harmonic / _PASS))
+    have = slowest[1] / float(speeds_hz.max())
+    if have < need:
+        raise InputError(
+            f"tacho channel {name!r}: the fastest revolution ({float(speeds_hz.max()):.4g} Hz) "
+            f"holds {have:.1f} samples of {slowest[0]} ({slowest[1]:g} Hz); harmonics up "
+            f"to {promised_harmonic}/rev need at least {need}: a rotor's tacho pulses far "
+            "slower than its channels are sampled; check --pulses-per-rev or pick the "
+            "channel `hhcctl inspect` marks tacho?", path)
+    # A rotor's inertia keeps its speed from one revolution to the next: a jump means
+    # pulses the clean-up could not count (more than half of them missing, say).
+    jump = np.abs(np.diff(speeds_hz) / speeds_hz[:-1]) > MAX_SPEED_STEP
+    bad = np.asarray(interpolated, bool).copy()
+    bad[1:] |= jump
+    bad[:-1] |= jump
+    share = float(np.mean(bad)) if len(bad) else 0.0
+    if share > MAX_FLAGGED_SHARE:
+        raise InputError(
+            f"tacho channel {name!r}: {share:.0%} of {len(bad)} revolutions fall on "
+            f"missing or spurious pulses or change speed by more than {MAX_SPEED_STEP:.0%} "
+            f"from one revolution to the next (at most {MAX_FLAGGED_SHARE:.0%}): the pulses "
+            "are not regular; try --tacho-level, --edge or --pulses-per-rev, or the channel "
+            "`hhcctl inspect` marks tacho?", path)
 
 
 class EdgeDetector:

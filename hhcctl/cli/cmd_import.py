@@ -22,6 +22,8 @@ __all__ = ["import_cmd"]
 @click.option("--pulse-azimuth-deg", type=FiniteFloat(-360.0, 360.0), help="Azimuth of blade 1 when the pulse fires (default 0).")
 @click.option("--pulses-per-rev", type=count(1, 1024), help="Tacho pulses per revolution (default 1).")
 @click.option("--tacho-level", type=FiniteFloat(), help="Threshold (default: halfway between the tacho's low and high levels).")
+@click.option("--rotor-hz", type=FiniteFloat(0.0, 1e4, min_open=True),
+              help="The rotor's nominal speed, Hz (default: the map's rotor.nominal_hz); the tacho must show it within the speed tolerance.")
 @click.option("--edge", type=click.Choice(["rising", "falling"]), help="Pulse edge (default rising).")
 @click.option("--channels", help="Select and rename: Z1=ai0,Z2=ai1,... (all other channels by default).")
 @click.option("--map", "map_path", type=click.Path(dir_okay=False),
@@ -36,7 +38,7 @@ __all__ = ["import_cmd"]
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document.")
 def import_cmd(sources, tacho, output, pulse_azimuth_deg, pulses_per_rev, tacho_level, edge,
                channels, map_path, samples_per_rev, test_point, controls_path, time_column,
-               sample_rate, as_json):
+               sample_rate, rotor_hz, as_json):
     """Resample time-sampled DAQ SOURCES onto S samples per revolution (see docs/import.md).
 
     A source that cannot be imported is reported on stderr and the others are still
@@ -49,7 +51,8 @@ def import_cmd(sources, tacho, output, pulse_azimuth_deg, pulses_per_rev, tacho_
         tacho=tacho, pulses_per_rev=pulses_per_rev, pulse_azimuth_deg=pulse_azimuth_deg,
         tacho_level=tacho_level, edge=edge, channels=parse_channels_option(channels),
         map_path=map_path, samples_per_rev=samples_per_rev, test_point=test_point,
-        controls_path=controls_path, time_column=time_column, sample_rate=sample_rate)
+        controls_path=controls_path, time_column=time_column, sample_rate=sample_rate,
+        rotor_hz=rotor_hz)
     if not output:
         raise InputError("-o: the output name is empty")
     out = Path(output)
