@@ -98,6 +98,7 @@ class CsvSource(TimeSource):
         addr = qualified_names([("csv", names[i]) for i in self._cols])
         for a, i in zip(addr, self._cols):
             self.channels.append(SourceChannel(name=a, unit=cols[i][1], timebase=0, key=i))
+        self._number(self.channels)
         self._ncols = len(names)
         self._parsed: tuple[int, np.ndarray] | None = None
 

@@ -157,7 +157,10 @@ def _specs(source, settings: ImportSettings, imap: ImportMap, tacho_name: str) -
     where = f"map {imap.path}: " if imap.path else ""
     if settings.channels is not None:
         specs = []
-        for name, src in settings.channels:
+        for name, given in settings.channels:
+            src = source.resolve(given)  # a name, or inspect's number "7" / "#7"
+            if name == given:  # "ai3" or "7" alone keeps the source channel's name
+                name = src
             base = by_name.get(name, ChannelSpec(name=name, source=src))
             specs.append(ChannelSpec(**{**asdict(base), "source": src}))
     elif imap.channels is not None:
@@ -169,6 +172,11 @@ def _specs(source, settings: ImportSettings, imap: ImportMap, tacho_name: str) -
             raise InputError(f"no channel besides the tacho {tacho_name!r}", source.path)
     for s in specs:
         if s.source not in source.channel_names:
+            other = [c for c in source.others if c.name == s.source]
+            if other:
+                raise InputError(f"{where}channel {s.name}: {s.source!r} is a {other[0].kind} "
+                                 f"channel: it {other[0].reason}; only numeric channels are "
+                                 "imported", source.path)
             raise InputError(f"{where}channel {s.name}: no channel {s.source!r} in the file "
                              f"(channels: {', '.join(source.channel_names)})", source.path)
     return specs
@@ -266,6 +274,7 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
             raise InputError("--tacho NAME is required (channels: "
                              f"{', '.join(src.channel_names)})", path)
         tch = src.channel(tacho_name, "tacho channel")
+        tacho_name = tch.name  # the name when an index was given
         specs = _specs(src, s, imap, tacho_name)
         chans = [src.channel(sp.source) for sp in specs]
         for tb in {tch.timebase, *(c.timebase for c in chans)}:
@@ -285,6 +294,9 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
         status = _status(az.revs, f, rotor)
         bls = _band_limits(src, chans, opts.S, f)
         warnings = _warnings(chans, bls, az, opts.S, f)
+        if s.channels is None and imap.channels is None and src.others:
+            warnings.append(f"{len(src.others)} channel(s) left out, not numeric: "
+                            + ", ".join(f"{c.name} ({c.kind})" for c in src.others))
         scaling = _scaling(src, chans, specs)
         t_ref = src.time_span(tch.timebase)[0]
         sha = digest.result()
@@ -422,9 +434,14 @@ def _band_limits(src, chans, S: int, f: np.ndarray) -> list:
 
 
 def _warnings(chans, bls, az: _Azimuth, S: int, f: np.ndarray) -> list[str]:
-    out = [f"channel {c.name} sampled at {bl.source_rate_hz:g} Hz, below S*f = "
-           f"{S * f.max():.0f} Hz: harmonics above {bl.highest_harmonic}/rev are "
-           "interpolated, not measured" for c, bl in zip(chans, bls) if bl.below_output_rate]
+    # one line per source rate, naming every channel it applies to
+    below: dict = {}
+    for c, bl in zip(chans, bls):
+        if bl.below_output_rate:
+            below.setdefault((bl.source_rate_hz, bl.highest_harmonic), []).append(c.name)
+    out = [f"{'channel' if len(names) == 1 else 'channels'} {', '.join(names)} sampled at "
+           f"{rate:g} Hz, below S*f = {S * f.max():.0f} Hz: harmonics above {top}/rev are "
+           "interpolated, not measured" for (rate, top), names in below.items()]
     if az.too_long:
         out.append(f"{az.too_long} revolution(s) longer than 4.29 s (below 0.23 Hz) left out: "
                    "period_ns cannot hold them")

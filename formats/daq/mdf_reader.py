@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hhcctl.errors import FormatError
+from hhcctl.errors import FormatError, InputError
 from hhcctl.formats.daq.sources import SourceChannel, Timebase, TimeSource, qualified_names, require
 
 __all__ = ["MdfSource"]
@@ -54,6 +54,83 @@ def _open_quietly(asammdf, src) -> str | None:
     return fault
 
 
+#: Why a channel of each non-numeric kind is not imported.
+NOT_NUMERIC = {
+    "string": "holds text, not numbers",
+    "byte array": "holds raw bytes, not numbers",
+    "structure": "is a structure; its numeric members are channels of their own",
+    "bus frame": ("holds bus frames (event-sampled CAN/LIN/FlexRay/Ethernet logging), not a "
+                  "sampled signal; decode it to signals with the bus database first "
+                  "(asammdf MDF.extract_bus_logging)"),
+    "value-to-text": ("has a value-to-text conversion: its physical values are text (states, "
+                      "labels), not numbers"),
+    "array": "holds several values per sample (an array channel)",
+    "complex": "holds complex numbers",
+    "mime": "holds embedded media (MIME samples or streams)",
+    "date/time": "holds CANopen dates or times",
+    "all invalid": "is marked invalid throughout (its invalidation flag)",
+    "sync": "is a synchronisation channel (a position in an attached stream), not a signal",
+}
+_BUS_PREFIXES = ("CAN_", "LIN_", "FLX_", "ETH_", "MOST_")
+
+
+def channel_kind(version: str, group, ch) -> str:
+    """The kind of an MDF channel, from asammdf's channel block: ``"numeric"``,
+    ``"numeric, invalidation bits"``, ``"master"``, ``"sync"`` or a key of
+    :data:`NOT_NUMERIC`.
+
+    Uses the block's own fields (``channel_type``, ``data_type``, ``flags``, the
+    conversion's ``conversion_type``, the group's bus-event flag, the dtype asammdf decodes
+    to) rather than the dtype of samples read, so nothing is read to decide.
+    """
+    if str(version).startswith("4"):
+        from asammdf.blocks import v4_constants as c
+        if ch.channel_type in (c.CHANNEL_TYPE_MASTER, c.CHANNEL_TYPE_VIRTUAL_MASTER):
+            return "master"
+        if ch.channel_type == c.CHANNEL_TYPE_SYNC:
+            return "sync"
+        bus = bool(group.channel_group.flags & c.FLAG_CG_BUS_EVENT) or bool(
+            ch.flags & c.FLAG_CN_BUS_EVENT)
+        strings = (c.DATA_TYPE_STRING_LATIN_1, c.DATA_TYPE_STRING_UTF_8,
+                   c.DATA_TYPE_STRING_UTF_16_LE, c.DATA_TYPE_STRING_UTF_16_BE,
+                   getattr(c, "DATA_TYPE_STRING_WITH_BOM", -1))
+        other = {c.DATA_TYPE_MIME_SAMPLE: "mime", c.DATA_TYPE_MIME_STREAM: "mime",
+                 c.DATA_TYPE_CANOPEN_DATE: "date/time", c.DATA_TYPE_CANOPEN_TIME: "date/time",
+                 c.DATA_TYPE_COMPLEX_INTEL: "complex", c.DATA_TYPE_COMPLEX_MOTOROLA: "complex"}
+        text_conv = (c.CONVERSION_TYPE_TABX, c.CONVERSION_TYPE_RTABX, c.CONVERSION_TYPE_TTAB,
+                     c.CONVERSION_TYPE_TRANS, c.CONVERSION_TYPE_BITFIELD)
+        all_invalid = bool(ch.flags & c.FLAG_CN_ALL_INVALID)
+        invalidation = bool(ch.flags & c.FLAG_CN_INVALIDATION_PRESENT)
+    else:
+        from asammdf.blocks import v2_v3_constants as c
+        if ch.channel_type == c.CHANNEL_TYPE_MASTER:
+            return "master"
+        bus = False
+        strings, other = (c.DATA_TYPE_STRING,), {}
+        text_conv = (c.CONVERSION_TYPE_TABX, c.CONVERSION_TYPE_RTABX)
+        all_invalid = invalidation = False
+    if bus or str(ch.name).startswith(_BUS_PREFIXES):
+        return "bus frame"
+    if all_invalid:
+        return "all invalid"
+    if ch.data_type in strings:
+        return "string"
+    if ch.data_type in other:
+        return other[ch.data_type]
+    if ch.data_type == c.DATA_TYPE_BYTEARRAY:
+        return "structure" if getattr(ch, "component_addr", 0) else "byte array"
+    conv = getattr(ch, "conversion", None)
+    if conv is not None and conv.conversion_type in text_conv:
+        return "value-to-text"
+    try:
+        dt = np.dtype(ch.dtype_fmt)
+        if dt.shape or dt.fields:
+            return "array"
+    except (TypeError, AttributeError):
+        pass
+    return "numeric, invalidation bits" if invalidation else "numeric"
+
+
 class MdfSource(TimeSource):
     """An MDF 3 or 4 file.
 
@@ -92,17 +169,22 @@ class MdfSource(TimeSource):
                 self.timebases.append(Timebase(label=f"channel group {gi}", n=n))
                 self._master[tb] = gi
                 for ci, ch in enumerate(grp.channels):
-                    if ci == master:
+                    kind = channel_kind(self._mdf.version, grp, ch)
+                    if ci == master or kind == "master":
                         continue
                     entries.append((f"group{gi}", ch.name))
-                    found.append((tb, gi, ci, ch))
+                    found.append((tb, gi, ci, ch, kind))
         except Exception as exc:
             raise FormatError(f"damaged MDF channel tables ({type(exc).__name__})", self.path,
                               fault="mdf") from None
-        for name, (tb, gi, ci, ch) in zip(qualified_names(entries), found):
+        ordered = []
+        for name, (tb, gi, ci, ch, kind) in zip(qualified_names(entries), found):
             unit = getattr(ch, "unit", "") or ""
-            self.channels.append(SourceChannel(name=name, unit=str(unit), timebase=tb,
-                                               key=(gi, ci)))
+            c = SourceChannel(name=name, unit=str(unit), timebase=tb, key=(gi, ci), kind=kind,
+                              reason=NOT_NUMERIC.get(kind))
+            (self.others if c.reason else self.channels).append(c)
+            ordered.append(c)
+        self._number(ordered)
         self._prefetch: dict = {}
 
     def _whole_group(self, tb: int) -> None:
@@ -119,7 +201,7 @@ class MdfSource(TimeSource):
         except Exception:  # a channel select cannot decode: fall back to one get each
             return
         for c, sig in zip(members, sigs):
-            self._prefetch[("v", c.name)] = sig.samples
+            self._prefetch[("v", c.name)] = (sig.samples, sig.invalidation_bits)
         if sigs:
             self._prefetch[("t", tb)] = sigs[0].timestamps
 
@@ -129,11 +211,14 @@ class MdfSource(TimeSource):
             if ("v", ch.name) not in self._prefetch:
                 self._whole_group(ch.timebase)
             if ("v", ch.name) in self._prefetch:
-                return np.asarray(self._prefetch.pop(("v", ch.name)), dtype=np.float64)
+                v, invalid = self._prefetch.pop(("v", ch.name))
+                return self._valid(ch, v, invalid, i0)
         try:
-            v, _ = self._mdf.get(group=gi, index=ci, record_offset=i0, record_count=i1 - i0,
-                                 samples_only=True)
-            return np.asarray(v, dtype=np.float64)
+            # every record, the invalid ones too (asammdf drops them otherwise), and their
+            # invalidation bits, so an invalid sample is refused where it is
+            v, invalid = self._mdf.get(group=gi, index=ci, record_offset=i0,
+                                       record_count=i1 - i0, samples_only=True,
+                                       ignore_invalidation_bits=True)
         except (TypeError, ValueError) as exc:
             raise FormatError(f"channel {ch.name} is not numeric ({exc})", self.path,
                               fault="mdf") from None
@@ -141,6 +226,21 @@ class MdfSource(TimeSource):
             raise FormatError(f"cannot read channel {ch.name} samples {i0}..{i1} "
                               f"({type(exc).__name__}): truncated or corrupt", self.path,
                               fault="mdf") from None
+        return self._valid(ch, v, invalid, i0)
+
+    def _valid(self, ch, v, invalid, i0: int) -> np.ndarray:
+        """``v`` as float64, refused if asammdf marks a sample invalid or it is not numbers."""
+        if invalid is not None and len(invalid) and np.any(invalid):
+            bad = np.flatnonzero(np.asarray(invalid))
+            raise InputError(f"channel {ch.name}: {len(bad)} sample(s) marked invalid by the "
+                             f"file's invalidation bits, the first at sample {i0 + int(bad[0])}; "
+                             "leave the channel out (--channels) or cut the recording",
+                             self.path)
+        v = np.asarray(v)
+        if v.dtype.kind not in "iufb" or v.ndim != 1:
+            raise InputError(f"channel {ch.name} is not numeric (asammdf gives {v.dtype} "
+                             f"samples of shape {v.shape[1:] or '()'})", self.path)
+        return v.astype(np.float64, copy=False)
 
     def _read_times(self, tb, i0, i1):
         if self.n_blocks(tb) == 1:

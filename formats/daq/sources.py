@@ -12,6 +12,7 @@ is only the addressing and caching that lets the importer stream through them.
 
 from __future__ import annotations
 
+import re
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -97,12 +98,29 @@ class SourceChannel:
         Index into :attr:`TimeSource.timebases`.
     key : object
         The reader's own address of the channel.
+    kind : str
+        ``"numeric"`` (``"numeric, invalidation bits"`` when the file can mark samples
+        invalid), or what else the channel holds (``"string"``, ``"byte array"``,
+        ``"bus frame"``, ``"value-to-text"``, ...; see the readers).
+    reason : str or None
+        Why the channel cannot be imported (None for a numeric one).
+    index : int
+        Its number in the file's listing, from 1 (``hhcctl inspect``'s ``#`` column);
+        ``--tacho`` and ``--channels`` take it in place of the name.
     """
 
     name: str
     unit: str
-    timebase: int
+    timebase: int | None
     key: object = None
+    kind: str = "numeric"
+    reason: str | None = None
+    index: int = 0
+
+    @property
+    def numeric(self) -> bool:
+        """True when the channel holds numbers the import can take."""
+        return self.reason is None
 
 
 @dataclass
@@ -127,7 +145,10 @@ class TimeSource:
 
     def __init__(self, path: str):
         self.path = str(path)
+        #: The numeric channels, which the import can take.
         self.channels: list[SourceChannel] = []
+        #: Every other channel (text, bytes, bus frames, ...): listed, never read.
+        self.others: list[SourceChannel] = []
         self.timebases: list[Timebase] = []
         #: Start of the recording, UTC ISO 8601, when the file says.
         self.start_utc: str | None = None
@@ -176,11 +197,39 @@ class TimeSource:
         """Channel addresses in file order."""
         return [c.name for c in self.channels]
 
+    def listing(self) -> list[SourceChannel]:
+        """Every channel, numeric or not, in the file's order (numbered by ``index``)."""
+        return sorted(self.channels + self.others, key=lambda c: c.index)
+
+    def _number(self, ordered: list[SourceChannel]) -> None:
+        for i, c in enumerate(ordered, 1):
+            c.index = i
+
+    def resolve(self, text: str) -> str:
+        """A channel's address from its name or its ``index`` (``7`` or ``#7``); a name
+        wins over an index that reads the same."""
+        names = {c.name for c in self.channels + self.others}
+        if text in names:
+            return text
+        m = re.fullmatch(r"#?(\d+)", text.strip())
+        if m:
+            for c in self.channels + self.others:
+                if c.index == int(m.group(1)):
+                    return c.name
+        return text
+
     def channel(self, name: str, what: str = "channel") -> SourceChannel:
-        """The channel called ``name``; InputError listing the available ones otherwise."""
+        """The channel called ``name`` (or numbered so); InputError listing the available
+        ones otherwise, or saying why a non-numeric one cannot be taken."""
+        name = self.resolve(name)
         for c in self.channels:
             if c.name == name:
                 return c
+        for c in self.others:
+            if c.name == name:
+                raise InputError(f"{what} {name!r} is a {c.kind} channel: it {c.reason}; only "
+                                 "numeric channels are imported (hhcctl inspect lists each "
+                                 "channel's kind)", self.path)
         raise InputError(f"no {what} {name!r} in the file (channels: {', '.join(self.channel_names)})",
                          self.path)
 

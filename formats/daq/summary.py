@@ -7,10 +7,13 @@ Only the first block of each channel is read, so the summary of a file of any si
 from __future__ import annotations
 
 import re
+import shlex
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from hhcctl.errors import InputError
 
 __all__ = ["ChannelInfo", "SourceSummary", "summarize"]
 
@@ -19,14 +22,19 @@ _TACHO_NAME = re.compile(r"tach|rpm|pulse|trig|1p|once|opr|keyphas|azim|speed|re
 
 @dataclass
 class ChannelInfo:
-    """One channel: address, unit, rate (Hz), samples, duration (s), tacho-like."""
+    """One channel: its number (``--tacho``/``--channels`` take it), address, kind
+    (``numeric``, ``string``, ``bus frame``, ...), unit, rate (Hz), samples, duration (s),
+    tacho-like, and why it cannot be imported (None when it can)."""
 
+    index: int
     name: str
+    kind: str
     unit: str
     rate_hz: float | None
-    samples: int
+    samples: int | None
     duration_s: float | None
     tacho_like: bool
+    not_imported: str | None = None
 
 
 @dataclass
@@ -39,6 +47,7 @@ class SourceSummary:
     channels: list = field(default_factory=list)
     tacho_candidates: list = field(default_factory=list)
     command: str = ""
+    warnings: list = field(default_factory=list)
 
     def to_json(self) -> dict:
         """Plain JSON types."""
@@ -59,6 +68,15 @@ def _pulse_like(v: np.ndarray) -> bool:
     return near > 0.9 and edges >= 2
 
 
+def _first_block(src, c) -> np.ndarray:
+    """The first block of a numeric channel; empty if the reader refuses its samples (a
+    channel with invalid samples is still listed, and ``import`` says why it refuses)."""
+    try:
+        return src.block_values(c, 0)
+    except InputError:
+        return np.zeros(0)
+
+
 def summarize(path, *, time_column=None, sample_rate=None) -> SourceSummary:
     """Channels, rates and units of a time-sampled DAQ file, and its tacho candidates.
 
@@ -76,17 +94,27 @@ def summarize(path, *, time_column=None, sample_rate=None) -> SourceSummary:
             t = src.block_times(tb, 0)
             rate = b.rate_hz or ((len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else None)
             rates[tb] = rate
-        for c in src.channels:
-            b = src.timebases[c.timebase]
-            rate = rates[c.timebase]
-            v = src.block_values(c, 0)
-            like = bool(_pulse_like(v)) or (bool(_TACHO_NAME.search(c.name)) and _pulse_like(v))
-            out.channels.append(ChannelInfo(name=c.name, unit=c.unit, rate_hz=rate, samples=b.n,
-                                            duration_s=None if not rate else (b.n - 1) / rate,
-                                            tacho_like=like))
+        for c in src.listing():
+            b = src.timebases[c.timebase] if c.timebase is not None else None
+            rate = rates[c.timebase] if b is not None else None
+            # only numeric channels are ever read: a string or bus channel is listed by
+            # its kind, never converted to numbers
+            like = c.numeric and _pulse_like(_first_block(src, c))
+            out.channels.append(ChannelInfo(
+                index=c.index, name=c.name, kind=c.kind, unit=c.unit, rate_hz=rate,
+                samples=None if b is None else b.n,
+                duration_s=None if not rate else (b.n - 1) / rate, tacho_like=bool(like),
+                not_imported=c.reason))
         named = [c.name for c in out.channels if c.tacho_like and _TACHO_NAME.search(c.name)]
         out.tacho_candidates = named + [c.name for c in out.channels
                                         if c.tacho_like and c.name not in named]
-        tacho = out.tacho_candidates[0] if out.tacho_candidates else "NAME"
-        out.command = f"hhcctl import {path} --tacho {tacho} -o {Path(path).stem}.tdx"
+        tacho = shlex.quote(out.tacho_candidates[0]) if out.tacho_candidates else "NAME"
+        out.command = (f"hhcctl import {shlex.quote(str(path))} --tacho {tacho} "
+                       f"-o {shlex.quote(Path(path).stem + '.tdx')}")
+        skipped = [c for c in out.channels if c.not_imported]
+        if skipped:
+            kinds = sorted({c.kind for c in skipped})
+            out.warnings.append(f"{len(skipped)} channel(s) not imported, not numeric "
+                                f"({', '.join(kinds)}): "
+                                + ", ".join(f"#{c.index} {c.name}" for c in skipped))
     return out

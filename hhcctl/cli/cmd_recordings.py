@@ -88,14 +88,22 @@ def _inspect_time_source(file, as_json) -> None:
         return
     click.echo(f"{summ.path}: {summ.format} sampled in time, started {summ.start_utc or '-'}; "
                "not yet on the rotor azimuth")
-    click.echo(f"  {'channel':<24}{'unit':<8}{'rate Hz':>12}{'samples':>12}{'s':>10}")
+    # the name last, so a long one (TDMS names carry dates and device paths) cannot push
+    # the columns out of line; --tacho and --channels take the # as well as the name
+    w = max(4, *(len(c.kind) for c in summ.channels)) if summ.channels else 4
+    click.echo(f"  {'#':>3}  {'kind':<{w}}  {'unit':<8}{'rate Hz':>12}{'samples':>12}{'s':>10}"
+               "          channel")
     for c in summ.channels:
         rate = f"{c.rate_hz:.6g}" if c.rate_hz else "-"
         dur = f"{c.duration_s:.2f}" if c.duration_s is not None else "-"
-        mark = "  tacho?" if c.tacho_like else ""
-        click.echo(f"  {c.name:<24}{c.unit or '-':<8}{rate:>12}{c.samples:>12}{dur:>10}{mark}")
+        mark = "tacho?" if c.tacho_like else ""
+        samples = "-" if c.samples is None else str(c.samples)
+        click.echo(f"  {c.index:>3}  {c.kind:<{w}}  {c.unit or '-':<8}{rate:>12}{samples:>12}"
+                   f"{dur:>10}  {mark:<8}{c.name}")
     looks = ", ".join(summ.tacho_candidates) or "none"
     click.echo(f"  looks like a tacho: {looks}")
+    for warning in summ.warnings:
+        click.echo(f"  note: {warning}")
     click.echo(f"  to import: {summ.command}")
 
 
