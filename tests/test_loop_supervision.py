@@ -77,7 +77,7 @@ def test_clean_run_arms_then_disarms_the_watchdog(rig, tmp_path):
     with RigClient(handle.rig_address, load_key(key)) as c:
         wd = c.status().raw["watchdog"]
     assert wd["armed"] is False and wd["trips"] == 0
-    assert not (tmp_path / "w" / LOCK_FILE).read_text()   # released
+    assert not (tmp_path / "w" / LOCK_FILE).exists()   # released: a clean finish leaves no lock
 
 
 def test_heartbeats_continue_while_the_operator_is_asked(rig, tmp_path):

@@ -10,7 +10,8 @@ from hhcctl.cli import text
 from hhcctl.cli.options import (echo_json, harmonics_option, json_option, rev_range_option,
                                 settle_option, signals_option)
 from hhcctl.cli.progress import progress
-from hhcctl.errors import HhcctlError
+from hhcctl.cli.std_streams import STDIO, input_file, is_stdio, output_file
+from hhcctl.errors import HhcctlError, InputError
 
 __all__ = ["inspect_cmd", "analyze_cmd", "convert_cmd"]
 
@@ -50,53 +51,87 @@ def _inspect_doc(rec) -> dict:
 
 
 @click.command("inspect")
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False), metavar="FILE...")
 @json_option
-def inspect_cmd(file, as_json):
-    """Show FILE's header summary and damage report (.tdx or .mcap); for a time-sampled
-    DAQ file (MDF4/MDF3, TDMS, CSV) its channels, rates and units, the channels that look
-    like a tacho and the ``hhcctl import`` command to run."""
+def inspect_cmd(files, as_json):
+    """Show each FILE's header summary and damage report (.tdx or .mcap; - reads standard
+    input); for a time-sampled DAQ file (MDF4/MDF3, TDMS, CSV) its channels, rates and
+    units, the channels that look like a tacho and the ``hhcctl import`` command to run.
+
+    A file that cannot be read is reported on stderr and the others are still shown; the
+    exit code is then that file's (2 for bad input). With --json, one file gives its
+    document; several give ``{"recordings": [...], "errors": [...]}``.
+    """
+    docs, texts, errors = [], [], []
+    for f in files:
+        try:
+            doc, txt = _inspect_one(f)
+            docs.append(doc)
+            texts.append(txt)
+        except HhcctlError as exc:
+            errors.append((f, exc))
+            click.echo(f"hhcctl: error: {exc}", err=True)
+    if as_json:
+        if len(files) == 1 and docs:
+            echo_json(docs[0])
+        else:
+            doc = {"recordings": docs}
+            if errors:
+                doc["errors"] = [{"file": str(f), "error": str(e), "exit_code": e.exit_code}
+                                 for f, e in errors]
+            echo_json(doc)
+    else:
+        for txt in texts:
+            click.echo(txt)
+    if errors:
+        sys.exit(max(e.exit_code for _, e in errors))
+
+
+def _inspect_one(file) -> tuple[dict, str]:
+    """The inspect document of one file and its text (a recording's, or a time-sampled
+    source's)."""
     from hhcctl.formats.opening import TIME_SAMPLED, open_recording, sniff_format
 
-    if sniff_format(file) in TIME_SAMPLED:
-        _inspect_time_source(file, as_json)
-        return
-    doc = _inspect_doc(open_recording(file))
-    if as_json:
-        echo_json(doc)
-        return
-    click.echo(f"{doc['file']}: test point {doc['test_point'] or '-'}, started {doc['start_utc']}")
+    with input_file(file) as path:
+        if sniff_format(path) in TIME_SAMPLED:
+            from hhcctl.formats.daq.summary import summarize
+
+            summ = summarize(path)
+            return summ.to_json(), _time_source_text(summ)
+        doc = _inspect_doc(open_recording(path))
+    if is_stdio(file):
+        doc["file"] = STDIO
+    return doc, _inspect_text(doc)
+
+
+def _inspect_text(doc) -> str:
+    lines = [f"{doc['file']}: test point {doc['test_point'] or '-'}, started {doc['start_utc']}"]
     rotor = doc["rotor"] or {}
-    click.echo(f"  rotor: {rotor.get('blades')} blades, {rotor.get('nominal_hz')} Hz nominal; "
-               f"{doc['samples_per_rev']} samples/rev")
-    click.echo(f"  channels ({len(doc['channels'])}): {', '.join(doc['channels'])}")
-    click.echo(f"  balance calibration: {'yes' if doc['balance_calibration'] else 'no'}")
-    click.echo(f"  revolutions: {doc['revolutions']} intact, {doc['duration_s']:.2f} s")
-    click.echo(f"  damage: {doc['damage']}")
+    lines.append(f"  rotor: {rotor.get('blades')} blades, {rotor.get('nominal_hz')} Hz nominal; "
+                 f"{doc['samples_per_rev']} samples/rev")
+    lines.append(f"  channels ({len(doc['channels'])}): {', '.join(doc['channels'])}")
+    lines.append(f"  balance calibration: {'yes' if doc['balance_calibration'] else 'no'}")
+    lines.append(f"  revolutions: {doc['revolutions']} intact, {doc['duration_s']:.2f} s")
+    lines.append(f"  damage: {doc['damage']}")
     if doc["flagged_revolutions"]:
         shown = ", ".join(map(str, doc["flagged_revolutions"][:20]))
         more = " ..." if len(doc["flagged_revolutions"]) > 20 else ""
-        click.echo(f"  flagged rev_index: {shown}{more}")
+        lines.append(f"  flagged rev_index: {shown}{more}")
+    return "\n".join(lines)
 
 
-def _inspect_time_source(file, as_json) -> None:
-    from hhcctl.formats.daq.summary import summarize
-
-    summ = summarize(file)
-    if as_json:
-        echo_json(summ.to_json())
-        return
-    click.echo(f"{summ.path}: {summ.format} sampled in time, started {summ.start_utc or '-'}; "
-               "not yet on the rotor azimuth")
-    click.echo(f"  {'channel':<24}{'unit':<8}{'rate Hz':>12}{'samples':>12}{'s':>10}")
+def _time_source_text(summ) -> str:
+    lines = [f"{summ.path}: {summ.format} sampled in time, started {summ.start_utc or '-'}; "
+             "not yet on the rotor azimuth",
+             f"  {'channel':<24}{'unit':<8}{'rate Hz':>12}{'samples':>12}{'s':>10}"]
     for c in summ.channels:
         rate = f"{c.rate_hz:.6g}" if c.rate_hz else "-"
         dur = f"{c.duration_s:.2f}" if c.duration_s is not None else "-"
         mark = "  tacho?" if c.tacho_like else ""
-        click.echo(f"  {c.name:<24}{c.unit or '-':<8}{rate:>12}{c.samples:>12}{dur:>10}{mark}")
-    looks = ", ".join(summ.tacho_candidates) or "none"
-    click.echo(f"  looks like a tacho: {looks}")
-    click.echo(f"  to import: {summ.command}")
+        lines.append(f"  {c.name:<24}{c.unit or '-':<8}{rate:>12}{c.samples:>12}{dur:>10}{mark}")
+    lines.append(f"  looks like a tacho: {', '.join(summ.tacho_candidates) or 'none'}")
+    lines.append(f"  to import: {summ.command}")
+    return "\n".join(lines)
 
 
 @click.command("analyze")
@@ -111,9 +146,12 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
     """Harmonic analysis (n/rev coefficients, window statistics, steady verdict) of FILES.
 
     A file that cannot be read is reported on stderr and the others are still analysed;
-    the exit code is then 2.
+    the exit code is then 2. ``-`` reads one recording from standard input.
     """
     from hhcctl.pipelines.analysis import analyze
+
+    if sum(map(is_stdio, files)) > 1:
+        raise InputError("standard input (-) can be read once")
 
     results, errors = [], []
     many = len(files) > 1
@@ -123,8 +161,12 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
             # One file: revolutions of that file; several: files done (+ the current share).
             each = (lambda d, t, i=i: bar(i + d / max(t, 1), len(files))) if many else bar
             try:
-                results.append(analyze(f, harmonics=harmonics, signals=signals, hub=hub,
-                                       revs=rev_range, settle=settle, on_progress=each))
+                with input_file(f) as path:
+                    r = analyze(path, harmonics=harmonics, signals=signals, hub=hub,
+                                revs=rev_range, settle=settle, on_progress=each)
+                if is_stdio(f):
+                    r.file = STDIO
+                results.append(r)
             except HhcctlError as exc:
                 errors.append((f, exc))
                 click.echo(f"hhcctl: error: {exc}", err=True)
@@ -151,7 +193,11 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
               help="Uncompressed bytes per MCAP chunk.")
 @json_option
 def convert_cmd(file, output, compression, harmonics, chunk_size, as_json):
-    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on (see docs/mcap.md)."""
+    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on (see docs/mcap.md).
+
+    ``-`` as FILE reads standard input; ``-o -`` writes the archive to standard output
+    (the summary line then goes to stderr).
+    """
     import dataclasses
 
     from hhcctl import __version__
@@ -159,12 +205,20 @@ def convert_cmd(file, output, compression, harmonics, chunk_size, as_json):
     from hhcctl.pipelines.harmonics import block_coefficients
 
     topic = HarmonicsTopic(harmonics, block_coefficients)
-    with progress(f"converting {file}", "revs", as_json=as_json) as bar:
-        res = write_mcap(file, output, compression=compression, harmonics=topic,
+    to_stdout = is_stdio(output)
+    if to_stdout and as_json:
+        raise InputError("--json and -o - both want standard output: give -o a file name")
+    with progress(f"converting {file}", "revs", as_json=as_json) as bar, \
+            input_file(file) as src, output_file(output, suffix=".mcap") as out:
+        res = write_mcap(src, out, compression=compression, harmonics=topic,
                          chunk_size=chunk_size, producer=f"hhcctl {__version__}",
                          on_progress=bar)
+    if to_stdout:
+        res = dataclasses.replace(res, path=STDIO)
+    if is_stdio(file):
+        res = dataclasses.replace(res, source=STDIO)
     if as_json:
         echo_json({**dataclasses.asdict(res), "ratio": res.ratio})
         return
     click.echo(f"{res.path}: {res.revolutions} revolutions, {res.chunks} chunks, {res.compression}, "
-               f"{res.bytes_written} bytes ({res.ratio:.2f} x source)")
+               f"{res.bytes_written} bytes ({res.ratio:.2f} x source)", err=to_stdout)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import json
 import os
 import sys
 
@@ -88,14 +89,18 @@ class LazyGroup(click.Group):
         # exit code 2 for every kind of bad input, usage included.
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        argv = list(sys.argv[1:] if args is None else args)
+        wants_json = "--json" in (argv[:argv.index("--")] if "--" in argv else argv)
         try:
             rv = super().main(args, prog_name, complete_var, False, **extra)
         except click.UsageError as exc:
             where = f"{exc.ctx.command_path}: " if exc.ctx is not None else ""
             click.echo(f"hhcctl: error: {where}{exc.format_message()}", err=True)
+            _json_failure(wants_json, f"{where}{exc.format_message()}", exc.exit_code)
             sys.exit(exc.exit_code)
         except click.ClickException as exc:
             exc.show()
+            _json_failure(wants_json, exc.format_message(), exc.exit_code)
             sys.exit(exc.exit_code)
         except click.exceptions.Abort:
             click.echo("hhcctl: aborted", err=True)
@@ -119,6 +124,14 @@ class LazyGroup(click.Group):
                 raise
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
             raise CliError(f"{where}{exc.strerror or exc}", 2) from exc
+
+
+def _json_failure(wants_json: bool, message: str, exit_code: int) -> None:
+    """With ``--json``, a failure is a JSON document too: ``{"errors": [...]}`` on stdout
+    (the shape ``analyze --json`` gives a file it could not read), so a script reading
+    stdout always gets a document. The one line on stderr stays."""
+    if wants_json:
+        click.echo(json.dumps({"errors": [{"error": message, "exit_code": exit_code}]}, indent=1))
 
 
 class _PipeClosed(Exception):

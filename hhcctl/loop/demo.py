@@ -193,11 +193,11 @@ def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: in
         pass
     if plots:
         try:
-            from hhcctl.reporting.plot_data import draw_all
             from hhcctl.reporting.report import write_report
 
-            res.plots = [str(p) for p in draw_all(wd)]
-            res.report = write_report(wd, wd / "report.html").path
+            # drawn once, into WORKDIR/plots, and embedded in the report from there
+            rep = write_report(wd, wd / "report.html", plots_dir=wd / "plots")
+            res.plots, res.report = rep.plot_files, rep.path
         except ImportError as exc:  # matplotlib is an extra: say so, do not fail the run
             res.notes.append(f"plots and report skipped: {exc} (pip install 'hhcctl[plots]')")
     res.elapsed_s = time.monotonic() - t0

@@ -11,7 +11,7 @@ heartbeats stop and the rig ramps its dynamic inputs to zero after its watchdog 
 the owner's pid and process start time, held under an exclusive ``flock`` for the run's
 life. A second ``loop`` or ``--resume`` on the folder is refused while the owner lives;
 a lock left by a dead process (its pid gone, or reused by a process that started later)
-is stale and taken over.
+is stale and taken over. A clean finish removes the file (under the flock).
 
 Both are written by hand: the standard library has the primitives (``threading``,
 ``fcntl``) but no watchdog feeder or pid lock file with stale detection.
@@ -226,41 +226,62 @@ class RunLock:
         """
         import fcntl
 
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
-        try:
-            holder = self._read_holder(fd)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                locked = True
-            except BlockingIOError:
-                locked = False
-            # The flock is what excludes; the pid check also covers file systems where
-            # flock is a no-op (some network mounts). Our own pid in the file is an earlier
-            # run of this process whose lock was released (or never written back).
-            if not locked or (holder is not None and holder.pid != os.getpid() and holder.alive()):
-                who = (f"pid {holder.pid}, since {holder.since_utc}" if holder is not None
-                       else "another process")
-                raise RefusedError(f"another loop ({who}) is running in this work folder; "
-                                   "wait for it or stop it first", os.path.dirname(self.path))
-            self.stale = holder if holder is not None and holder.pid != os.getpid() else None
-            from hhcctl.journal import utc_now
+                holder = self._read_holder(fd)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    locked = True
+                except BlockingIOError:
+                    locked = False
+                if locked and not self._still_linked(fd):
+                    # The owner removed the file on its clean finish after we opened it:
+                    # our flock is on an orphaned inode; open the path afresh.
+                    os.close(fd)
+                    continue
+                # The flock is what excludes; the pid check also covers file systems where
+                # flock is a no-op (some network mounts). Our own pid in the file is an
+                # earlier run of this process whose lock was released (or never written back).
+                if not locked or (holder is not None and holder.pid != os.getpid() and holder.alive()):
+                    who = (f"pid {holder.pid}, since {holder.since_utc}" if holder is not None
+                           else "another process")
+                    raise RefusedError(f"another loop ({who}) is running in this work folder; "
+                                       "wait for it or stop it first", os.path.dirname(self.path))
+                self.stale = holder if holder is not None and holder.pid != os.getpid() else None
+                from hhcctl.journal import utc_now
 
-            doc = {"pid": os.getpid(), "started": _start_time(os.getpid()), "since_utc": utc_now()}
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, (json.dumps(doc) + "\n").encode(), 0)
-            os.fsync(fd)
-        except BaseException:
-            os.close(fd)
-            raise
+                doc = {"pid": os.getpid(), "started": _start_time(os.getpid()), "since_utc": utc_now()}
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, (json.dumps(doc) + "\n").encode(), 0)
+                os.fsync(fd)
+            except BaseException:
+                os.close(fd)
+                raise
+            break
         self._fd = fd
         return self
 
+    def _still_linked(self, fd: int) -> bool:
+        """The open file is still the one at :attr:`path` (not removed or replaced)."""
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return False
+        mine = os.fstat(fd)
+        return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
+
     def release(self) -> None:
-        """Give the lock up (the file is emptied, not removed: removing it would let a
-        process that opened it before the removal lock an orphaned inode)."""
+        """Give the lock up: the file is removed while the flock is still held, so a clean
+        finish leaves no ``loop.lock``. A process that opened the file before the removal
+        finds, once it holds the flock, that its inode is no longer the path's and opens the
+        path afresh (:meth:`acquire`), so two processes never hold two inodes."""
         if self._fd is None:
             return
         try:
+            if self._still_linked(self._fd):
+                os.unlink(self.path)
+        except OSError:  # a read-only or vanished folder: emptied is released as well
             os.ftruncate(self._fd, 0)
         finally:
             os.close(self._fd)  # closing drops the flock

@@ -167,6 +167,8 @@ class ReportResult:
     steps : int
         Controller steps reported.
     tables : FinalTables
+    plot_files : list of str
+        The figure files kept (``plots_dir`` of :func:`write_report`; empty without it).
     """
 
     path: str
@@ -175,6 +177,7 @@ class ReportResult:
     missing_plots: dict
     steps: int
     tables: FinalTables
+    plot_files: list = field(default_factory=list)
 
 
 # ------------------------------------------------------------------------------------
@@ -715,8 +718,12 @@ _CAPTIONS = {
 _WIDE = {"tmatrix", "progression"}
 
 
-def write_report(workdir, out_html) -> ReportResult:
+def write_report(workdir, out_html, *, plots_dir=None) -> ReportResult:
     """Write the self-contained HTML report of a loop work folder.
+
+    The plots are drawn once: into ``plots_dir`` when given (and kept there, as the demo
+    keeps them in ``WORKDIR/plots``), else into a temporary folder, and embedded from
+    those files.
 
     Parameters
     ----------
@@ -724,6 +731,8 @@ def write_report(workdir, out_html) -> ReportResult:
         The loop's work folder.
     out_html : str or Path
         The HTML file to write (atomically).
+    plots_dir : str or Path, optional
+        Keep the PNG figures in this folder (created).
 
     Returns
     -------
@@ -747,7 +756,8 @@ def write_report(workdir, out_html) -> ReportResult:
     figs, missing = [], {}
     with tempfile.TemporaryDirectory(prefix="hhcctl-report-") as tmp:
         results: dict = {}
-        draw_all(wf, out_dir=tmp, fmt="png", results=results)
+        kept = draw_all(wf, out_dir=tmp if plots_dir is None else plots_dir, fmt="png",
+                        results=results)
         for kind, res in results.items():
             if isinstance(res, str):
                 missing[kind] = res
@@ -798,7 +808,8 @@ def write_report(workdir, out_html) -> ReportResult:
     data = text.encode("utf-8")
     write_bytes_atomic(out, data)
     return ReportResult(path=str(out), bytes=len(data), plots=[k for k, _ in figs],
-                        missing_plots=missing, steps=len(wf.steps_numbers()), tables=ft)
+                        missing_plots=missing, steps=len(wf.steps_numbers()), tables=ft,
+                        plot_files=[] if plots_dir is None else [str(p) for p in kept])
 
 
 @dataclass
