@@ -12,8 +12,9 @@ machine may be loaded; the ratios are what the issues ask for):
    largest difference in N. Goal: <= 1e-6 N.
 3. **Cost slopes** (issue 26): analysis time against channels, harmonics and revolutions
    (each doubled from a base), as the log-log slope (1 = linear).
-4. **Text vs JSON** (issue 26): ``hhcctl analyze --hub --harmonics 0-1023`` of the sample
-   recording (13 signals), text against ``--json``, fresh processes. Goal: within 1.5x.
+4. **Text vs JSON** (issue 26): ``hhcctl analyze --hub --signals <all 8> --harmonics
+   0-1023`` of the sample recording (13 signals), text against ``--json``, fresh
+   processes, interleaved. Goal: within 1.5x.
 5. **Memory**: peak RSS of ``hhcctl analyze --json`` on a one-hour recording (17.5 Hz,
    63,000 revolutions, --memory-channels channels), a fresh process.
 
@@ -120,16 +121,20 @@ def slopes(d: Path, repeats: int) -> dict:
 
 
 def text_vs_json(repeats: int) -> dict:
+    # the sample's 8 channels and the 5 hub loads: 13 signals x 1024 orders
     cmd = [sys.executable, "-m", "hhcctl.cli", "analyze", str(SAMPLE), "--hub",
-           "--harmonics", "0-1023"]
+           "--signals", "Z1,Z2,Z3,Z4,X1,X2,Y1,P1", "--harmonics", "0-1023"]
 
     def run(extra):
         t0 = time.perf_counter()
         subprocess.run(cmd + extra, stdout=subprocess.DEVNULL, check=True)
         return time.perf_counter() - t0
     run([])
-    t_text = statistics.median(run([]) for _ in range(max(1, repeats // 2)))
-    t_json = statistics.median(run(["--json"]) for _ in range(max(1, repeats // 2)))
+    text_t, json_t = [], []
+    for _ in range(max(3, repeats)):   # interleaved, so a load change hits both alike
+        text_t.append(run([]))
+        json_t.append(run(["--json"]))
+    t_text, t_json = statistics.median(text_t), statistics.median(json_t)
     return {"signals": 13, "harmonics": 1024, "text_s": t_text, "json_s": t_json,
             "ratio": max(t_text, t_json) / min(t_text, t_json), "goal_ratio": 1.5}
 

@@ -276,14 +276,25 @@ class Recording:
         """Indices of the named channels; InputError for an unknown name."""
         if channels is None:
             return list(range(len(self.channels)))
-        names = self.channel_names
+        pos = self._channel_positions
         out = []
         for name in channels:
-            if name not in names:
-                raise InputError(f"no channel {name!r} (channels: {', '.join(names)})",
-                                 self.path)
-            out.append(names.index(name))
+            if name not in pos:
+                names = self.channel_names
+                shown = ", ".join(names[:20]) + (f", ... ({len(names)} in all)"
+                                                 if len(names) > 20 else "")
+                raise InputError(f"no channel {name!r} (channels: {shown})", self.path)
+            out.append(pos[name])
         return out
+
+    @property
+    def _channel_positions(self) -> dict:
+        # Built once per recording (a dict lookup per name: linear in the channel count).
+        cached = self.__dict__.get("_channel_pos")
+        if cached is None or len(cached) != len(self.channels):
+            cached = {c.name: i for i, c in enumerate(self.channels)}
+            self.__dict__["_channel_pos"] = cached
+        return cached
 
     def counts(self, revs=None, channels=None) -> np.ndarray:
         """Raw ADC counts, int16, shape (R, S, C).

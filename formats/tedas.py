@@ -44,6 +44,7 @@ __all__ = [
     "block_dtype",
     "validate_header",
     "parse_channels",
+    "MAX_CHANNELS",
 ]
 
 MAGIC = b"TEDASX01"
@@ -86,6 +87,15 @@ def block_dtype(samples_per_rev: int, n_channels: int) -> np.dtype:
 #: Largest samples per revolution a header may declare (the spec sets only the lower
 #: bound, 8; one block of 2**20 samples of 64 channels is already 128 MiB).
 MAX_SAMPLES_PER_REV = 1 << 20
+#: Largest channel count a header may declare: a full TEDAS stream has 250 channels;
+#: 4096 leaves 16x headroom and bounds one block of 2048 samples at 16 MiB (docs/analysis.md).
+MAX_CHANNELS = 4096
+#: Largest |scale| (units per count) and |offset| (units) a channel may declare: the
+#: statistics square physical values and sum thousands of them, so 32768 * 1e30 keeps
+#: every such sum far from float64 overflow (1.8e308); anything larger is a corrupt or
+#: absurd header, refused at open rather than turned into infinities.
+MAX_SCALE = 1e30
+MAX_OFFSET = 1e30
 
 
 def _is_number(x) -> bool:
@@ -142,6 +152,9 @@ def validate_header(header, path: str | None = None) -> None:
     chans = header["channels"]
     if not isinstance(chans, list) or not chans:
         raise FormatError("channels is not a non-empty list", path, fault="channels")
+    if len(chans) > MAX_CHANNELS:
+        raise FormatError(f"the header lists {len(chans)} channels, this reader takes at most "
+                          f"{MAX_CHANNELS}", path, fault="channels")
     seen = set()
     for i, ch in enumerate(chans):
         if not isinstance(ch, dict):
@@ -157,10 +170,13 @@ def validate_header(header, path: str | None = None) -> None:
             raise FormatError(f"channel name {ch['name']!r} is not unique", path,
                               fault="channels")
         seen.add(ch["name"])
-        for k in ("scale", "offset"):
+        for k, limit in (("scale", MAX_SCALE), ("offset", MAX_OFFSET)):
             if not _is_number(ch[k]):
-                raise FormatError(f"channel {ch['name']}: {k} is not a number: {ch[k]!r}",
+                raise FormatError(f"channel {ch['name']}: {k} is not a number: {ch[k]!r:.40}",
                                   path, fault="channels")
+            if abs(ch[k]) > limit:
+                raise FormatError(f"channel {ch['name']}: {k} {ch[k]!r:.40} is beyond the "
+                                  f"+-{limit:g} this reader takes", path, fault="channels")
     if not isinstance(header["controls"], dict):
         raise FormatError("controls is not an object", path, fault="controls")
     _validate_balance(header.get("balance"), path)

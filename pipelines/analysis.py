@@ -26,7 +26,9 @@ What it does, in order:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -39,7 +41,8 @@ from hhcctl.pipelines import stationarity
 
 __all__ = ["analyze", "AnalysisResult", "HarmonicStats", "Interference", "steady_verdict",
            "line_test", "parse_settle", "HUB_LOADS", "parse_label",
-           "overall_steady", "drift_message"]
+           "overall_steady", "drift_message", "clock_position", "round_se", "round_to_se",
+           "se_decimals"]
 
 #: Hub loads selected by ``hub=True`` (Mz, rotor torque, is no control target).
 HUB_LOADS = ("Fx", "Fy", "Fz", "Mx", "My")
@@ -51,6 +54,12 @@ class HarmonicStats:
     """Window statistics of one signal's n/rev coefficients (unit of the signal).
 
     For n = 0, ``c`` is the mean and ``s`` is 0.
+
+    ``se_c``/``se_s`` are std / sqrt(count), as if the revolutions were independent; the
+    ``*_eff`` standard errors and those of amplitude and phase use the effective sample
+    size of the steady verdict (count / tau_int, the revolutions' autocorrelation allowed
+    for; docs/analysis.md). Phase (deg, [0, 360)) and clock position: the n/rev component
+    is ``amp cos(n psi - phase)`` (docs/analysis.md); both NaN/"" for n = 0.
     """
 
     c: float
@@ -61,6 +70,13 @@ class HarmonicStats:
     se_c: float
     se_s: float
     count: int
+    phase_deg: float = float("nan")
+    clock: str = ""
+    ess: float = float("nan")
+    se_c_eff: float = float("nan")
+    se_s_eff: float = float("nan")
+    se_amp: float = float("nan")
+    se_phase_deg: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -159,6 +175,14 @@ class AnalysisResult:
     channels : list of dict
         The header entries (name, unit, kind, azimuth_deg, ...) of the channels analysed,
         so that a consumer can lay transducers out without the recording.
+    amp, phase_deg : ndarray, shape (K, N_signals)
+        Amplitude of the window means (|c| for n = 0) and phase in degrees, [0, 360)
+        (NaN for n = 0): the n/rev component is ``amp cos(n psi - phase)``.
+        :func:`clock_position` gives the clock reading of a phase.
+    se_c_eff, se_s_eff, se_amp, se_phase_deg : ndarray, shape (K, N_signals)
+        Standard errors of the window-mean coefficients, amplitude and phase (deg), with
+        the effective sample size ``ess`` (the revolutions' autocorrelation allowed for;
+        the covariance of c and s enters amplitude and phase by the delta method).
     """
 
     file: str
@@ -194,15 +218,29 @@ class AnalysisResult:
     damage: dict = field(default_factory=dict)
     first_t_pulse_ns: int = 0
     channels: list = field(default_factory=list)
+    amp: np.ndarray = None
+    phase_deg: np.ndarray = None
+    se_c_eff: np.ndarray = None
+    se_s_eff: np.ndarray = None
+    se_amp: np.ndarray = None
+    se_phase_deg: np.ndarray = None
 
     # -- access ---------------------------------------------------------------------
+    @cached_property
+    def _positions(self) -> tuple[dict, dict]:
+        # One lookup table per result: a per-pair list search made every table row cost
+        # the whole table (issue 26: 62.7 s of text for 1024 orders x 13 signals).
+        return ({n: k for k, n in enumerate(self.harmonics)},
+                {sig: i for i, sig in enumerate(self.signals)})
+
     def _index(self, signal: str, n: int) -> tuple[int, int]:
-        if signal not in self.signals:
+        orders, sigs = self._positions
+        if signal not in sigs:
             raise InputError(f"signal {signal!r} was not analysed (have {', '.join(self.signals)})",
                              self.file)
-        if n not in self.harmonics:
+        if n not in orders:
             raise InputError(f"harmonic {n} was not analysed (have {self.harmonics})", self.file)
-        return self.harmonics.index(n), self.signals.index(signal)
+        return orders[n], sigs[signal]
 
     @property
     def count(self) -> int:
@@ -212,14 +250,25 @@ class AnalysisResult:
     def stats(self, signal: str, n: int) -> HarmonicStats:
         """Window statistics of ``signal`` at order ``n``."""
         k, i = self._index(signal, n)
+        return self._stats_at(k, i)
+
+    def _stats_at(self, k: int, i: int) -> HarmonicStats:
+        n = self.harmonics[k]
         cnt = self.revolutions_used
         root = np.sqrt(cnt) if cnt else np.nan
         c, s = float(self.mean_c[k, i]), float(self.mean_s[k, i])
+        extra = {}
+        if self.se_amp is not None:
+            phase = float(self.phase_deg[k, i])
+            extra = dict(phase_deg=phase, clock=clock_position(phase),
+                         ess=float(self.ess[k, i]), se_c_eff=float(self.se_c_eff[k, i]),
+                         se_s_eff=float(self.se_s_eff[k, i]), se_amp=float(self.se_amp[k, i]),
+                         se_phase_deg=float(self.se_phase_deg[k, i]))
         return HarmonicStats(
             c=c, s=s, amp=float(np.hypot(c, s)) if n else abs(c),
             std_c=float(self.std_c[k, i]), std_s=float(self.std_s[k, i]),
             se_c=float(self.std_c[k, i] / root), se_s=float(self.std_s[k, i] / root),
-            count=cnt,
+            count=cnt, **extra,
         )
 
     def amplitude(self, signal: str, n: int) -> float:
@@ -300,19 +349,53 @@ class AnalysisResult:
     # -- output ---------------------------------------------------------------------
     def to_json(self) -> dict:
         """The ``hhcctl analyze --json`` document of this recording."""
+        # Every array to nested lists once, then one dict per pair: linear in signals x
+        # orders, with no per-pair numpy scalar conversions.
+        cnt = self.revolutions_used
+        root = math.sqrt(cnt) if cnt else math.nan
+        K, N = self.mean_c.shape
+        none = [[None] * N for _ in range(K)]
+
+        def rows(a, fn=None):
+            if a is None:
+                return none
+            v = np.asarray(a, dtype=float).tolist()
+            return v if fn is None else [[fn(x) for x in row] for row in v]
+        mc, ms, sc, ss = rows(self.mean_c), rows(self.mean_s), rows(self.std_c), rows(self.std_s)
+        ok = np.asarray(self.steady_ok, bool).tolist()
+        drift, dz = rows(self.drift), rows(self.drift_z)
+        pv, ess = rows(self.p_value, _num), rows(self.ess, _num)
+        with_se = self.se_amp is not None
+        if with_se:
+            # Rounded to what they support: standard errors to two significant digits,
+            # the phase to the decimal of its standard error (whole arrays at once).
+            ph_deg = np.asarray(self.phase_deg, float)
+            sph_deg = np.asarray(self.se_phase_deg, float)
+            ph = rows(_round_arrays(ph_deg, sph_deg), _num)
+            sph = rows(_round_arrays(sph_deg, sph_deg), _num)
+            sce = rows(_round_arrays(self.se_c_eff, self.se_c_eff), _num)
+            sse = rows(_round_arrays(self.se_s_eff, self.se_s_eff), _num)
+            sa = rows(_round_arrays(self.se_amp, self.se_amp), _num)
+            clocks = [[clock_position(x) or None for x in row] for row in ph_deg.tolist()]
         harm = {}
         for i, sig in enumerate(self.signals):
-            harm[sig] = {}
+            per = harm[sig] = {}
             for k, n in enumerate(self.harmonics):
-                st = self.stats(sig, n)
-                harm[sig][str(n)] = {
-                    "c": st.c, "s": st.s, "amp": st.amp, "std_c": st.std_c, "std_s": st.std_s,
-                    "se_c": st.se_c, "se_s": st.se_s, "count": st.count,
-                    "steady": bool(self.steady_ok[k, i]),
-                    "drift": float(self.drift[k, i]), "drift_z": float(self.drift_z[k, i]),
-                    "p_value": _num(self.p_value[k, i]) if self.p_value is not None else None,
-                    "ess": _num(self.ess[k, i]) if self.ess is not None else None,
+                c, s_ = mc[k][i], ms[k][i]
+                doc = {
+                    "c": c, "s": s_, "amp": math.hypot(c, s_) if n else abs(c),
+                    "std_c": sc[k][i], "std_s": ss[k][i],
+                    "se_c": sc[k][i] / root, "se_s": ss[k][i] / root, "count": cnt,
+                    "steady": ok[k][i], "drift": drift[k][i], "drift_z": dz[k][i],
+                    "p_value": pv[k][i], "ess": ess[k][i],
                 }
+                if with_se:
+                    doc.update({
+                        "phase_deg": ph[k][i], "clock": clocks[k][i],
+                        "se_c_eff": sce[k][i], "se_s_eff": sse[k][i],
+                        "se_amp": sa[k][i], "se_phase_deg": sph[k][i],
+                    })
+                per[str(n)] = doc
         return {
             "file": self.file,
             "test_point": self.test_point,
@@ -418,10 +501,91 @@ def parse_label(label: str) -> tuple[str, int, str]:
         raise InputError(f"bad coefficient label {label!r} (use e.g. Z1.1c, Fz.4s)") from None
 
 
+def clock_position(phase_deg: float) -> str:
+    """A phase as a clock reading ``"h:mm"``: 12:00 at 0 deg, one hour per 30 deg.
+
+    The hours run with the azimuth, in the direction of rotation (conventions.md: psi
+    increases with the rotation; 12 o'clock is psi = 0, blade 1 over the tail, where the
+    1/rev pulse fires), so a 1/rev peak at psi = 90 deg reads 3:00. The minutes are
+    rounded (one minute is half a degree). "" for a NaN phase.
+    """
+    if not math.isfinite(phase_deg):
+        return ""
+    minutes = int(round((phase_deg % 360.0) * 2.0)) % 720   # 720 minutes per 360 deg
+    hours, mins = divmod(minutes, 60)
+    return f"{hours or 12}:{mins:02d}"
+
+
+def se_decimals(se: float, digits: int = 2) -> int | None:
+    """Decimals that keep ``digits`` significant digits of a standard error (None: no se).
+
+    A value is given to the same decimal as its standard error (so 130.4353 with a
+    standard error of 1.2 reads 130.4). Negative for large errors (hundreds: -1).
+    """
+    if not (math.isfinite(se) and se > 0):
+        return None
+    return digits - 1 - math.floor(math.log10(se))
+
+
+def round_se(se: float, digits: int = 2) -> float:
+    """A standard error rounded to ``digits`` significant digits (unchanged if 0 or NaN)."""
+    d = se_decimals(se, digits)
+    return se if d is None else round(se, d)
+
+
+def round_to_se(value: float, se: float, digits: int = 2) -> float:
+    """``value`` rounded to the decimal of its standard error's ``digits``-th digit."""
+    d = se_decimals(se, digits)
+    if d is None or not math.isfinite(value):
+        return value
+    return round(value, d)
+
+
+def _round_arrays(value, se, digits: int = 2) -> np.ndarray:
+    """:func:`round_to_se` of whole arrays (values without a finite, positive se kept)."""
+    value = np.asarray(value, dtype=float)
+    se = np.asarray(se, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = np.isfinite(se) & (se > 0) & np.isfinite(value)
+        d = np.where(ok, digits - 1 - np.floor(np.log10(np.where(ok, se, 1.0))), 0.0)
+        d = np.clip(d, -300, 300)
+        # Multiply by an exact power of ten for d >= 0, divide by one for d < 0: the
+        # integer then divided (multiplied) back is the nearest double to the decimal.
+        up = 10.0 ** np.abs(d)
+        r = np.where(d >= 0, np.rint(value * up) / up, np.rint(value / up) * up)
+    return np.where(ok, r, value)
+
+
+def _uncertainty(c, s, mean_c, mean_s, std_c, std_s, ess, orders):
+    """Amplitude, phase and standard errors of the window means, arrays (K, N).
+
+    The variance of a mean of R correlated revolutions is var / ESS with ESS = R / tau_int
+    the verdict's effective sample size; amplitude and phase by the delta method with the
+    c-s covariance: var A = (c^2 v_c + s^2 v_s + 2 c s v_cs) / A^2, var phi = (s^2 v_c
+    + c^2 v_s - 2 c s v_cs) / A^4 (rad^2).
+    """
+    R = c.shape[0]
+    zero = (np.asarray(orders) == 0)[:, None]
+    ess = np.where(np.isfinite(ess) & (ess > 0), ess, float(R))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cov = (((c - mean_c) * (s - mean_s)).sum(axis=0) / max(R - 1, 1)
+               if R > 1 else np.zeros_like(mean_c))
+        vc, vs, vcs = std_c ** 2 / ess, std_s ** 2 / ess, cov / ess
+        amp = np.where(zero, np.abs(mean_c), np.hypot(mean_c, mean_s))
+        a2 = mean_c ** 2 + mean_s ** 2
+        var_amp = np.where(zero, vc, (mean_c ** 2 * vc + mean_s ** 2 * vs
+                                      + 2 * mean_c * mean_s * vcs) / a2)
+        var_ph = (mean_s ** 2 * vc + mean_c ** 2 * vs - 2 * mean_c * mean_s * vcs) / (a2 * a2)
+        phase = np.where(zero, np.nan, np.degrees(np.arctan2(mean_s, mean_c)) % 360.0)
+        se_ph = np.where(zero | (a2 == 0), np.nan, np.degrees(np.sqrt(np.maximum(var_ph, 0))))
+        se_amp = np.where(~zero & (a2 == 0), np.sqrt(vc + vs), np.sqrt(np.maximum(var_amp, 0)))
+    return amp, phase, np.sqrt(vc), np.sqrt(vs), se_amp, se_ph
+
+
 def _num(x) -> float | None:
     """A float for JSON (NaN and infinity, which JSON cannot hold, as None)."""
     x = float(x)
-    return x if np.isfinite(x) else None
+    return x if math.isfinite(x) else None
 
 
 def parse_settle(value) -> str | int:
@@ -495,13 +659,14 @@ def steady_verdict(c: np.ndarray, s: np.ndarray, orders, alpha: float | None = N
 def _resolve_signals(rec: Recording, signals, hub: bool):
     """Split requested signals into channels and hub loads; the channels to read."""
     names = rec.channel_names
+    name_set = set(names)   # sets: a file of many channels costs linear time, not quadratic
     cal = None
     if signals is None:
         wanted = list(HUB_LOADS) if hub else list(names)
     else:
         wanted = list(signals) + ([l for l in HUB_LOADS if l not in signals] if hub else [])
-    loads = [s for s in wanted if s not in names and s in _ALL_LOADS]
-    unknown = [s for s in wanted if s not in names and s not in _ALL_LOADS]
+    loads = [s for s in wanted if s not in name_set and s in _ALL_LOADS]
+    unknown = [s for s in wanted if s not in name_set and s not in _ALL_LOADS]
     if unknown:
         raise InputError(f"no signal {', '.join(unknown)} (channels: {', '.join(names)}; "
                          f"hub loads: {', '.join(_ALL_LOADS)})", rec.path)
@@ -515,9 +680,10 @@ def _resolve_signals(rec: Recording, signals, hub: bool):
         if missing:
             raise InputError(f"the balance calibration has no row for {', '.join(missing)}",
                              rec.path)
-    read = [s for s in wanted if s in names]
+    read = [s for s in wanted if s in name_set]
     if loads:
-        read += [t for t in cal[1] if t not in read]
+        have = set(read)
+        read += [t for t in cal[1] if t not in have]
     return wanted, read, loads, cal
 
 
@@ -564,8 +730,23 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     """
     settle = parse_settle(settle)
     rec = source if isinstance(source, Recording) else open_recording(source)
+    # Floating-point faults are checked where they can arise (a header's absurd scale is
+    # refused at open; divisions are guarded) and the result is checked for finite
+    # values below: numpy's warnings never reach a user's stderr.
+    with np.errstate(all="ignore"):
+        return _analyze(rec, harmonics, signals, hub, revs, settle, chunk_revs,
+                        interference, alpha, on_progress)
+
+
+def _analyze(rec, harmonics, signals, hub, revs, settle, chunk_revs, interference, alpha,
+             on_progress) -> AnalysisResult:
     S = rec.samples_per_rev
-    orders = check_orders(harmonics, S)
+    try:
+        orders = check_orders(harmonics, S)
+    except InputError as exc:
+        if exc.path is not None:
+            raise
+        raise InputError(exc.reason, rec.path) from None
     wanted, read, loads, cal = _resolve_signals(rec, signals, hub)
     ch_idx = rec.channel_indices(read)
     names = rec.channel_names
@@ -620,18 +801,20 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
         if on_progress is not None:
             on_progress(start + len(pos), used.size)
 
-    units = {n: rec.channels[names.index(n)].unit for n in read}
+    read_pos = {n: i for i, n in enumerate(read)}
+    read_set = set(read)
+    units = {n: rec.channels[j].unit for n, j in zip(read, ch_idx)}
     # Hub loads are linear in the transducer readings, so in their coefficients too.
     sig_c, sig_s = [], []
     for sig in wanted:
-        if sig in read:
-            i = read.index(sig)
+        if sig in read_pos:
+            i = read_pos[sig]
             sig_c.append(cs[:, :, i])
             sig_s.append(ss[:, :, i])
         else:
             cal_loads, trans, C = cal
             row = C[cal_loads.index(sig)]
-            tidx = [read.index(t) for t in trans]
+            tidx = [read_pos[t] for t in trans]
             sig_c.append(cs[:, :, tidx] @ row)
             sig_s.append(ss[:, :, tidx] @ row)
             units[sig] = "N" if sig.startswith("F") else "N*m"
@@ -654,16 +837,24 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     # test alone can take a decay for correlated noise, so it is tested for and named.
     kept = 0 if settle == "auto" else stationarity.settling_length(c_all, s_all, orders).count
     mean_c, mean_s = c_all.mean(axis=0), s_all.mean(axis=0)
+    bad = ~(np.isfinite(mean_c) & np.isfinite(mean_s)).all(axis=0)
+    if bad.any():
+        names_bad = [sig for sig, b in zip(wanted, bad) if b]
+        raise InputError(f"non-finite coefficients of {', '.join(names_bad[:5])}: the "
+                         "samples or the calibration overflow float64", rec.path)
     ddof = 1 if used.size > 1 else 0
     std_c, std_s = c_all.std(axis=0, ddof=ddof), s_all.std(axis=0, ddof=ddof)
     ok, test = steady_verdict(c_all, s_all, orders, alpha)
+    amp, phase, se_c_eff, se_s_eff, se_amp, se_phase = _uncertainty(
+        c_all, s_all, mean_c, mean_s, std_c, std_s, test.ess, orders)
 
     periods = rec.period_ns[used].astype(float)
     rotor_hz = float(1e9 / periods.mean()) if periods.size and periods.mean() > 0 else rec.nominal_hz
 
     tones, line_tests = [], []
     if interference:
-        chans = [n for n in read if n in wanted] or read
+        wanted_set = set(wanted)
+        chans = [n for n in read if n in wanted_set] or read
         tones, line_tests = _interference(rec, used, chans, orders, rotor_hz)
 
     d = rec.damage
@@ -684,7 +875,9 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
                 "flagged_revolutions": len(d.flagged_revolutions)},
         first_t_pulse_ns=int(rec.t_pulse_ns[used[0]]),
         channels=[{"name": c.name, "unit": c.unit, "kind": c.kind, **c.meta}
-                  for c in rec.channels if c.name in read],
+                  for c in rec.channels if c.name in read_set],
+        amp=amp, phase_deg=phase, se_c_eff=se_c_eff, se_s_eff=se_s_eff, se_amp=se_amp,
+        se_phase_deg=se_phase,
     )
 
 

@@ -10,7 +10,8 @@ import pytest
 from hhcctl.errors import InputError
 from hhcctl.formats.opening import open_recording
 from hhcctl.formats.tedas import write_tdx
-from hhcctl.pipelines.analysis import analyze, parse_label, steady_verdict
+from hhcctl.pipelines.analysis import (analyze, clock_position, parse_label, round_se,
+                                       round_to_se, se_decimals, steady_verdict)
 from hhcctl.pipelines.analysis import defaults as analysis_defaults
 from hhcctl.pipelines.harmonics import block_coefficients, dft_matrix
 
@@ -269,3 +270,66 @@ def test_interference_search_bounds_memory_by_channel_blocks(tmp_path, monkeypat
         for ch in w["p_value"]:
             assert b["p_value"][ch] == pytest.approx(w["p_value"][ch], rel=1e-9)
             assert b["amplitude"][ch] == pytest.approx(w["amplitude"][ch], rel=1e-9)
+
+
+# -- phase, clock position and standard errors (issue 23 item 1) -----------------------
+@pytest.mark.parametrize("n,phase", [(1, 0.0), (1, 90.0), (1, 237.5), (2, 359.0), (5, 45.0)])
+def test_phase_of_an_analytic_signal(tmp_path, n, phase):
+    # x = A cos(n psi - phi): phase phi, whatever n; c = A cos phi, s = A sin phi.
+    rng = np.random.default_rng(n)
+    psi = 2 * np.pi * np.arange(S) / S
+    A = 40.0
+    x = A * np.cos(n * psi - np.radians(phase))[None, :, None] + rng.normal(0, 0.5, (32, S, 1))
+    res = analyze(make(tmp_path, x), harmonics=[0, n], interference=False)
+    st = res.stats("Z1", n)
+    assert st.amp == pytest.approx(A, abs=4 * st.se_amp + 0.01)
+    diff = (st.phase_deg - phase + 180.0) % 360.0 - 180.0
+    assert abs(diff) <= 4 * st.se_phase_deg + 0.02
+    assert 0.0 <= st.phase_deg < 360.0
+    # the standard error of the phase is that of the amplitude over the amplitude
+    assert np.radians(st.se_phase_deg) == pytest.approx(st.se_amp / A, rel=0.5)
+    assert np.isnan(res.stats("Z1", 0).phase_deg) and res.stats("Z1", 0).clock == ""
+
+
+@pytest.mark.parametrize("deg,clock", [(0.0, "12:00"), (90.0, "3:00"), (45.0, "1:30"),
+                                       (359.9, "12:00"), (359.0, "11:58"), (-90.0, "9:00"),
+                                       (float("nan"), "")])
+def test_clock_position(deg, clock):
+    assert clock_position(deg) == clock
+
+
+def test_rounding_to_the_standard_error():
+    assert round_se(1.2345) == 1.2 and round_se(0.0012345) == 0.0012 and round_se(123.4) == 120
+    assert round_to_se(130.4353, 1.2) == 130.4
+    assert round_to_se(130.4353, 12.0) == 130.0
+    assert round_to_se(130.4353, 0.0) == 130.4353   # no error known: unchanged
+    assert se_decimals(float("nan")) is None
+
+
+def test_standard_errors_allow_for_the_revolutions_autocorrelation(tmp_path):
+    # AR(1) per-revolution coefficients (rho = 0.8): the variance of a mean of R of them
+    # is sigma^2 (1 + rho) / (1 - rho) / R, 9x the independent figure std^2 / R.
+    rng = np.random.default_rng(11)
+    R, S_, rho, sigma = 3000, 16, 0.8, 1.0
+    e = rng.normal(0, sigma * np.sqrt(1 - rho ** 2), (R, 2))
+    ar = np.zeros((R, 2))
+    for r in range(1, R):
+        ar[r] = rho * ar[r - 1] + e[r]
+    psi = 2 * np.pi * np.arange(S_) / S_
+    c = 50 + ar[:, 0]
+    s = 20 + ar[:, 1]
+    x = (c[:, None] * np.cos(psi) + s[:, None] * np.sin(psi))[:, :, None]
+    res = analyze(make(tmp_path, x), harmonics=[1], interference=False,
+                  settle="none")
+    st = res.stats("Z1", 1)
+    truth = sigma * np.sqrt((1 + rho) / (1 - rho) / R)
+    assert st.se_c == pytest.approx(sigma / np.sqrt(R), rel=0.1)     # independent figure
+    assert st.se_c_eff == pytest.approx(truth, rel=0.25)
+    assert st.se_s_eff == pytest.approx(truth, rel=0.25)
+    # amplitude and phase by the delta method: along and across the mean vector
+    A = np.hypot(50, 20)
+    assert st.se_amp == pytest.approx(truth, rel=0.25)
+    assert np.radians(st.se_phase_deg) == pytest.approx(truth / A, rel=0.25)
+    doc = res.to_json()["harmonics"]["Z1"]["1"]
+    assert doc["se_amp"] == round_se(st.se_amp) and doc["clock"] == st.clock
+    assert doc["phase_deg"] == round_to_se(st.phase_deg, st.se_phase_deg)

@@ -153,3 +153,104 @@ def test_outputs_keep_the_umask_mode(tmp_path):
     for name in ("a.json", "b.html", "c.tdx"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.html", "c.tdx"]
+
+
+# -- issue 26: one line for every analyze fault ----------------------------------------
+def _proc(*args, warnings_as_errors=False):
+    """``hhcctl`` as a real process (stderr as the user sees it)."""
+    pre = ["-W", "error"] if warnings_as_errors else []
+    return subprocess.run([sys.executable, *pre, "-m", "hhcctl.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _raw_tdx(path, header, counts):
+    from tdx_bytes import block, preamble
+
+    raw = preamble(header) + b"".join(block(r, counts[r]) for r in range(len(counts)))
+    path.write_bytes(raw)
+    return path
+
+
+@pytest.mark.parametrize("field,value", [("scale", 1e308), ("scale", -1e31), ("offset", 1e300)])
+def test_absurd_scale_or_offset_is_refused_at_open_naming_the_field(tmp_path, field, value):
+    h = header_dict(64, channels=("Z1", "Z2"))
+    h["channels"][1][field] = value
+    path = _raw_tdx(tmp_path / "absurd.tdx", h, np.ones((4, 64, 2), np.int16))
+    r = _proc("analyze", path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert str(path) in lines[0] and "channel Z2" in lines[0] and field in lines[0]
+    assert "RuntimeWarning" not in r.stderr and r.stdout == ""
+
+
+def test_channel_count_beyond_the_limit_is_one_line(tmp_path):
+    from hhcctl.formats.tedas import MAX_CHANNELS
+
+    names = [f"C{i}" for i in range(MAX_CHANNELS + 1)]
+    path = _raw_tdx(tmp_path / "wide.tdx", header_dict(8, channels=names), np.zeros((0, 8, 1), np.int16))
+    r = _proc("analyze", path, "--json")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert str(path) in lines[0] and f"at most {MAX_CHANNELS}" in lines[0]
+
+
+def test_nyquist_error_names_the_file_once_per_file(tmp_path):
+    S = 8
+    path = write_tdx(tmp_path / "s8.tdx", header_dict(S), np.ones((4, S, 2), np.int16))
+    r = _proc("analyze", path, "--harmonics", "5")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert lines[0] == (f"hhcctl: error: {path}: harmonic 5 is at or above the Nyquist order 4 "
+                        "for 8 samples/rev")
+
+
+def test_bad_settle_with_many_files_is_one_usage_error(rec, tmp_path):
+    other = tmp_path / "b.tdx"
+    other.write_bytes(rec.read_bytes())
+    r = _proc("analyze", rec, other, "--settle", "x")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "--settle 'x'" in lines[0] and r.stdout == ""
+
+
+def test_numpy_warnings_never_reach_stderr(tmp_path):
+    # Degenerate but valid recordings (all zeros, one constant channel, one revolution):
+    # with every warning turned into an error, analyze still exits 0 and prints nothing
+    # on stderr.
+    S = 64
+    zeros = write_tdx(tmp_path / "zeros.tdx", header_dict(S), np.zeros((40, S, 2), np.int16))
+    const = np.zeros((40, S, 2), np.int16)
+    const[:, :, 1] = 1000
+    const_path = write_tdx(tmp_path / "const.tdx", header_dict(S), const)
+    one = write_tdx(tmp_path / "one.tdx", header_dict(S), np.ones((1, S, 2), np.int16))
+    for path in (zeros, const_path, one):
+        for extra in ([], ["--json"]):
+            r = _proc("analyze", path, *extra, warnings_as_errors=True)
+            assert r.returncode == 0 and r.stderr == "", (path, r.stderr)
+
+
+def test_text_and_json_are_formatted_from_the_arrays_not_per_pair_lookups(rec, monkeypatch):
+    # The quadratic path (a dict of every (signal, n), or a list search, per printed row)
+    # is gone: the formatters never call it.
+    from hhcctl.cli import text
+    from hhcctl.pipelines.analysis import AnalysisResult, analyze
+
+    res = analyze(rec, harmonics=range(0, 40))
+    monkeypatch.setattr(AnalysisResult, "steady_by", property(lambda self: 1 / 0))
+    monkeypatch.setattr(AnalysisResult, "stats", lambda self, *a: 1 / 0)
+    table = text.format_analysis(res)
+    assert len(table.splitlines()) >= 2 * 40 + 2
+    doc = res.to_json()
+    assert set(doc["harmonics"]["Z1"]) == {str(n) for n in range(40)}
+
+
+def test_analyze_text_shows_phase_clock_and_standard_error(rec):
+    r = run("analyze", rec, "--harmonics", "1", "--signals", "Z1")
+    assert r.exit_code == 0, r.output
+    head, row = r.output.splitlines()[1:3]
+    assert "phase" in head and "clock" in head and "se amp" in head
+    # 300 cos - 120 sin: amplitude 323.1, phase atan2(-120, 300) = 338.2 deg = 11:16
+    fields = row.split()
+    assert fields[:2] == ["Z1", "1"] and "11:16" in fields
+    assert float(fields[fields.index("11:16") - 2]) == pytest.approx(338.2, abs=0.1)

@@ -155,10 +155,13 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
     A file that cannot be read is reported on stderr and the others are still analysed;
     the exit code is then 2. ``-`` reads one recording from standard input.
     """
-    from hhcctl.pipelines.analysis import analyze
+    from hhcctl.pipelines.analysis import analyze, parse_settle
 
     if sum(map(is_stdio, files)) > 1:
         raise InputError("standard input (-) can be read once")
+    # Options are checked once, before any file: a bad --settle is one usage error, not
+    # one per file.
+    settle = parse_settle(settle)
 
     results, errors = [], []
     many = len(files) > 1
@@ -181,7 +184,8 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
         doc = {"recordings": [r.to_json() for r in results]}
         if errors:
             doc["errors"] = [{"file": str(f), "error": str(e)} for f, e in errors]
-        echo_json(doc)
+        # one line per (signal, n): recordings[i].harmonics[signal][n] is level 5
+        echo_json(doc, one_line_from=5)
     else:
         for r in results:
             click.echo(text.format_analysis(r))

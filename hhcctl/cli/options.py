@@ -16,6 +16,7 @@ One name, one meaning, everywhere:
 from __future__ import annotations
 
 import json
+import math
 
 import click
 
@@ -209,20 +210,62 @@ def _default(o):
     raise TypeError(f"not JSON: {type(o).__name__}")
 
 
-def _finite(doc):
-    """NaN/inf as null: the JSON standard has no NaN, and jq refuses it."""
-    import math
+def _key(k) -> str:
+    return json.dumps(k if isinstance(k, str) else next(iter(json.loads(json.dumps({k: 0})))))
 
-    if isinstance(doc, float):
-        return doc if math.isfinite(doc) else None
+
+def _one_line_encoder():
+    # One C encoder for every row (json.dumps with options builds a new encoder per
+    # call, which is most of the cost of a short row).
+    from json import encoder
+
+    if encoder.c_make_encoder is None:
+        return lambda doc: json.dumps(doc, allow_nan=False, default=_default)
+    enc = encoder.c_make_encoder(None, _default, encoder.encode_basestring_ascii, None,
+                                 ": ", ", ", False, False, False)
+    return lambda doc: "".join(enc(doc, 0))
+
+
+_ENCODE_ONE_LINE = None
+
+
+def _one_line(doc) -> str:
+    global _ENCODE_ONE_LINE
+    if _ENCODE_ONE_LINE is None:
+        _ENCODE_ONE_LINE = _one_line_encoder()
+    try:
+        return _ENCODE_ONE_LINE(doc)
+    except ValueError:  # NaN or infinity inside: null, as JSON has neither
+        return json.dumps(json.loads(json.dumps(doc, default=_default),
+                                     parse_constant=lambda _: None))
+
+
+def _indented(doc, one_line_from: int, level: int = 0) -> str:
+    """``json.dumps(doc, indent=1)`` with NaN as null, but containers at ``level >=
+    one_line_from`` on one line by the C encoder (the indenting encoder is pure Python:
+    seconds for a document of hundreds of thousands of values)."""
+    if isinstance(doc, float) and not math.isfinite(doc):
+        return "null"
+    if level >= one_line_from or not isinstance(doc, (dict, list)) or not doc:
+        return _one_line(doc)
+    pad, inner = " " * level, " " * (level + 1)
     if isinstance(doc, dict):
-        return {str(k): _finite(v) for k, v in doc.items()}
-    if isinstance(doc, (list, tuple)):
-        return [_finite(v) for v in doc]
-    return doc
+        items = [f"{inner}{_key(k)}: {_indented(v, one_line_from, level + 1)}"
+                 for k, v in doc.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    items = [inner + _indented(v, one_line_from, level + 1) for v in doc]
+    return "[\n" + ",\n".join(items) + "\n" + pad + "]"
 
 
-def echo_json(doc) -> None:
-    """Print ``doc`` as one JSON document (numpy values converted, NaN as null)."""
-    text = json.dumps(doc, default=_default)
-    click.echo(json.dumps(_finite(json.loads(text)), indent=1))
+def echo_json(doc, *, one_line_from: int | None = None) -> None:
+    """Print ``doc`` as one JSON document (numpy values converted, NaN as null).
+
+    ``one_line_from``: nesting level from which containers are printed on one line (a
+    large table, one row per line); by default every level is indented.
+    """
+    if one_line_from is not None:
+        click.echo(_indented(doc, one_line_from))
+        return
+    # NaN and infinity become null while the C parser reads them back (no Python walk).
+    finite = json.loads(json.dumps(doc, default=_default), parse_constant=lambda _: None)
+    click.echo(json.dumps(finite, indent=1))

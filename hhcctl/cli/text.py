@@ -134,8 +134,25 @@ def _median(a):
 
 
 
+def _row_decimals(se: float, lo: int, hi: int, fallback: int) -> int:
+    from hhcctl.pipelines.analysis import se_decimals
+
+    d = se_decimals(se)
+    return fallback if d is None else min(max(d, lo), hi)
+
+
 def format_analysis(res) -> str:
-    """The text table ``hhcctl analyze`` prints for one recording."""
+    """The text table ``hhcctl analyze`` prints for one recording.
+
+    One row per (signal, n): the window-mean cosine, sine and amplitude rounded to the
+    amplitude's standard error (two significant digits of it), that standard error and
+    the phase's (both with the effective sample size: the revolutions' autocorrelation
+    allowed for), the phase in degrees and as a clock position, and the
+    revolution-to-revolution standard deviations. Rows are formatted straight from the
+    result's arrays, so the cost is linear in signals x orders.
+    """
+    from hhcctl.pipelines.analysis import clock_position
+
     out = []
     steady = "steady" if res.steady else "NOT steady"
     out.append(f"{res.file}: test point {res.test_point or '-'}, {res.revolutions_used} of "
@@ -144,14 +161,28 @@ def format_analysis(res) -> str:
         why = ", ".join([f"{v} {k}" for k, v in res.excluded.items() if v]
                         + ([f"{res.settling} settling"] if res.settling else []))
         out.append(f"  left out: {why}")
-    out.append(f"  {'signal':<8}{'n':>3}{'cos':>13}{'sin':>13}{'amp':>13}{'std cos':>11}"
-               f"{'std sin':>11}  unit")
-    for sig in res.signals:
-        for n in res.harmonics:
-            st = res.stats(sig, n)
-            flag = "" if res.steady_by[(sig, n)] else "  drifting"
-            out.append(f"  {sig:<8}{n:>3}{st.c:>13.4f}{st.s:>13.4f}{st.amp:>13.4f}"
-                       f"{st.std_c:>11.4f}{st.std_s:>11.4f}  {res.units.get(sig, '')}{flag}")
+    out.append(f"  {'signal':<8}{'n':>4}{'cos':>12}{'sin':>12}{'amp':>12}{'se amp':>9}"
+               f"{'phase':>8}{'se':>6}{'clock':>7}{'std cos':>10}{'std sin':>10}  unit")
+    ok = res.steady_ok
+    for i, sig in enumerate(res.signals):
+        unit = res.units.get(sig, "")
+        for k, n in enumerate(res.harmonics):
+            c, s_ = float(res.mean_c[k, i]), float(res.mean_s[k, i])
+            amp = float(res.amp[k, i])
+            se_amp = float(res.se_amp[k, i])
+            d = _row_decimals(se_amp, 0, 6, 4)
+            if n:
+                ph, se_ph = float(res.phase_deg[k, i]), float(res.se_phase_deg[k, i])
+                dp = _row_decimals(se_ph, 0, 2, 1)
+                phase = f"{ph:>8.{dp}f}{se_ph:>6.{dp}f}" if se_ph == se_ph else f"{ph:>8.{dp}f}{'-':>6}"
+                clock = clock_position(ph)
+            else:
+                phase, clock = f"{'-':>8}{'-':>6}", "-"
+            flag = "" if ok[k, i] else "  drifting"
+            out.append(f"  {sig:<8}{n:>4}{c:>12.{d}f}{s_:>12.{d}f}{amp:>12.{d}f}"
+                       f"{_se_text(se_amp):>9}{phase}{clock:>7}"
+                       f"{float(res.std_c[k, i]):>10.{d}f}{float(res.std_s[k, i]):>10.{d}f}"
+                       f"  {unit}{flag}")
     for msg in res.unsteady():
         out.append(f"  not steady: {msg}")
     for t in res.interference:
@@ -160,6 +191,16 @@ def format_analysis(res) -> str:
                    f"amplitude {t.amplitude:.4g}, per-rev error up to {worst[1]:.3g} at {worst[0]}/rev, "
                    f"in the window mean {t.error_mean[worst[0]]:.3g}")
     return "\n".join(out)
+
+
+def _se_text(se: float) -> str:
+    """A standard error to two significant digits ("-" when there is none)."""
+    from hhcctl.pipelines.analysis import se_decimals
+
+    d = se_decimals(se)
+    if d is None:
+        return "-" if se != se else f"{se:g}"
+    return f"{se:.{max(d, 0)}f}" if d >= 0 else f"{round(se, d):.0f}"
 
 
 def format_controls(c: dict) -> str:
