@@ -28,14 +28,20 @@ FORMAT_NAMES = {"tdx": "TEDAS-like recording", "mcap": "MCAP archive",
 
 
 def _looks_like_csv(head: bytes) -> bool:
-    line = head.split(b"\n", 1)[0]
-    if not line or b"\x00" in head:
+    """A UTF-8 text whose first line that is not a ``#`` comment has a delimiter."""
+    if not head or b"\x00" in head:
         return False
-    try:
-        text = line.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        return False
-    return any(text.count(d) >= 1 for d in (",", ";", "\t")) and text.isprintable()
+    lines = head.split(b"\n")
+    for i, line in enumerate(lines[:-1] or lines):
+        try:
+            text = line.decode("utf-8-sig" if i == 0 else "utf-8").rstrip("\r")
+        except UnicodeDecodeError:
+            return False
+        if text.lstrip().startswith("#") or not text.strip():
+            continue
+        return (any(text.count(d) >= 1 for d in (",", ";", "\t"))
+                and text.replace("\t", " ").isprintable())
+    return False
 
 
 def sniff_format(path) -> str:
@@ -107,7 +113,8 @@ def open_recording(path) -> Recording:
     return read_tdx(p)
 
 
-def open_time_source(path, *, time_column: str | None = None, sample_rate: float | None = None):
+def open_time_source(path, *, time_column: str | None = None, sample_rate: float | None = None,
+                     delimiter: str | None = None, decimal: str | None = None):
     """Open a time-sampled DAQ file (ASAM MDF 3/4, NI TDMS, CSV), chosen by its content.
 
     Parameters
@@ -118,6 +125,8 @@ def open_time_source(path, *, time_column: str | None = None, sample_rate: float
         CSV: the time column (s).
     sample_rate : float, optional
         Hz, for a CSV without a time column or TDMS channels without waveform properties.
+    delimiter, decimal : str, optional
+        CSV: the field delimiter and the decimal mark, when not the ones detected.
 
     Returns
     -------
@@ -141,7 +150,8 @@ def open_time_source(path, *, time_column: str | None = None, sample_rate: float
         return TdmsSource(p, sample_rate=sample_rate)
     if kind == "csv":
         from hhcctl.formats.daq.csv_reader import CsvSource
-        return CsvSource(p, time_column=time_column, sample_rate=sample_rate)
+        return CsvSource(p, time_column=time_column, sample_rate=sample_rate,
+                         delimiter=delimiter, decimal=decimal)
     if kind in ("tdx", "mcap"):
         raise InputError(f"already a rotor-synchronous {FORMAT_NAMES[kind]}; nothing to import", p)
     raise FormatError("unknown format: not ASAM MDF (magic 'MDF     '), NI TDMS (lead-in "

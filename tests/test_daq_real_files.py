@@ -268,3 +268,90 @@ def test_a_warning_for_several_channels_is_printed_once(tmp_path):
     warn = [ln for ln in r.output.splitlines() if "below S*f" in ln]
     assert len(warn) == 1, r.output
     assert "channels ai0, ai1, ai2, ai3, ai4, ai5 sampled at 20000 Hz" in warn[0]
+
+
+# -- CSV as people export it ---------------------------------------------------------------
+def german_csv(path, t, chans, *, comments=("# DIAdem export", "# Prüfstand 2, Lauf 14"),
+               unit_row=True, quote=True, bom=True, crlf=True):
+    """What DIAdem or Excel write on a German-locale PC: ';' between fields, decimal
+    commas, quoted headers, a BOM, CRLF, comment lines and a unit row."""
+    q = '"' if quote else ""
+    nl = "\r\n" if crlf else "\n"
+    names = ["Zeit"] + list(chans)
+    head = ";".join(f"{q}{n}{q}" for n in names)
+    units = ";".join(f"{q}[{u}]{q}" for u in ["s"] + [u for _, u in chans.values()])
+    cols = np.column_stack([t] + [v for v, _ in chans.values()])
+    body = nl.join(";".join(f"{x:.9g}".replace(".", ",") for x in row) for row in cols)
+    text = nl.join([*comments, head] + ([units] if unit_row else []) + [body]) + nl
+    path.write_bytes((b"\xef\xbb\xbf" if bom else b"") + text.encode("utf-8"))
+    return path
+
+
+def test_german_csv_gives_the_harmonics_of_the_plain_csv(tmp_path):
+    from hhcctl.formats.tedas import read_tdx
+    from hhcctl.pipelines.analysis import analyze
+    t, chans = rig(20000, 1.5)
+    plain = write_csv(tmp_path / "plain.csv", t, chans)
+    de = german_csv(tmp_path / "de.csv", t, chans)
+    outs = {}
+    for name, src, extra in (("plain", plain, ()), ("de", de, ())):
+        out = tmp_path / f"{name}.tdx"
+        r = run("import", src, "--tacho", "tacho", *extra, "-o", out)
+        assert r.exit_code == 0, r.output
+        outs[name] = analyze(out, harmonics=(0, 1, 2, 3, 4), signals=["ai0", "ai1"])
+    for sig in ("ai0", "ai1"):
+        for n in range(5):
+            a, b = outs["plain"].stats(sig, n), outs["de"].stats(sig, n)
+            assert abs(a.c - b.c) <= 1e-6 and abs(a.s - b.s) <= 1e-6, (sig, n, a, b)
+    d = read_tdx(tmp_path / "de.tdx").header["import"]["settings"]["csv"]
+    assert d == {"delimiter": ";", "decimal": ",", "detected": ["delimiter", "decimal"],
+                 "bom": True, "crlf": True, "quoted": True, "comment_lines": 2,
+                 "unit_row": True}
+    assert [c["unit"] for c in read_tdx(tmp_path / "de.tdx").header["channels"]] == ["N", "N"]
+
+
+@pytest.mark.parametrize("variant", [dict(quote=False), dict(bom=False, crlf=False),
+                                     dict(unit_row=False, comments=())])
+def test_german_csv_variants_are_detected(tmp_path, variant):
+    t, chans = rig(20000, 1.0)
+    src = german_csv(tmp_path / "v.csv", t, chans, **variant)
+    r = run("import", src, "--tacho", "tacho", "--time-column", "Zeit", "-o", tmp_path / "v.tdx")
+    assert r.exit_code == 0, r.output
+
+
+def test_tab_separated_and_the_overrides(tmp_path):
+    t, chans = rig(20000, 1.0)
+    cols = np.column_stack([t] + [v for v, _ in chans.values()])
+    tab = tmp_path / "tab.txt.csv"
+    tab.write_text("\t".join(["time [s]"] + [f"{n} [{u}]" for n, (_, u) in chans.items()]) + "\n"
+                   + "\n".join("\t".join(f"{x:.9g}" for x in row) for row in cols) + "\n")
+    assert run("import", tab, "--tacho", "tacho", "-o", tmp_path / "a.tdx").exit_code == 0
+    r = run("import", tab, "--tacho", "tacho", "--delimiter", "tab", "--decimal", ".",
+            "-o", tmp_path / "b.tdx")
+    assert r.exit_code == 0, r.output
+    from hhcctl.formats.tedas import read_tdx
+    assert read_tdx(tmp_path / "b.tdx").header["import"]["settings"]["csv"]["detected"] == []
+    # a wrong override is a one-line refusal, not numbers read wrong
+    out = tmp_path / "c.tdx"
+    refused(run("import", tab, "--tacho", "tacho", "--delimiter", ";", "-o", out), out,
+            "tab.txt.csv")
+
+
+def test_an_empty_cell_names_its_row_and_column(tmp_path):
+    t, chans = rig(20000, 1.0)
+    src = german_csv(tmp_path / "hole.csv", t, chans)
+    lines = src.read_bytes().split(b"\r\n")
+    # line 5 of the file is data row 0 (2 comments, header, unit row); make row 1000's
+    # third column (ai1) empty
+    cells = lines[999].split(b";")
+    cells[2] = b""
+    lines[999] = b";".join(cells)
+    src.write_bytes(b"\r\n".join(lines))
+    out = tmp_path / "o.tdx"
+    refused(run("import", src, "--tacho", "tacho", "--time-column", "Zeit", "-o", out), out,
+            "hole.csv", "row 1000, column 3 (ai1): an empty cell")
+    cells[2] = b"n/a"
+    lines[999] = b";".join(cells)
+    src.write_bytes(b"\r\n".join(lines))
+    refused(run("import", src, "--tacho", "tacho", "--time-column", "Zeit", "-o", out), out,
+            "row 1000, column 3 (ai1): 'n/a' is not a number")

@@ -1,16 +1,28 @@
 """CSV text exports as a :class:`~.sources.TimeSource`, parsed by numpy.
 
-The layout the importer reads: one header row of ``name [unit]`` columns, then one row per
-sample, comma, semicolon or tab separated; a time column in seconds (``time``, ``t``,
-``time_s`` or the caller's choice), or a sample rate from the caller when there is none.
+The layout the importer reads: optional ``#`` comment lines, one header row of
+``name [unit]`` columns, optionally one row of units (``s;N;N`` or ``[s];[N];[N]``, as
+DIAdem and Excel write them), then one row per sample; a time column in seconds (``time``,
+``t``, ``time_s`` or the caller's choice), or a sample rate from the caller when there is
+none. The dialect is detected from the content (the first 64 KiB), each part overridable:
 
-numpy parses the numbers (``np.loadtxt`` on one block of rows at a time); what is written
-here is the row index: a single vectorised pass over the bytes finds where every block of
-rows starts, so any block can be parsed again later without holding the file in memory.
+- the delimiter: ``;``, tab or ``,`` — the one that splits the header and the first data
+  rows into the same number of fields (more than one);
+- the decimal mark: ``,`` when the data fields are numbers with a decimal comma (what a
+  German-locale PC writes, with ``;`` between fields), else ``.``;
+- a UTF-8 byte-order mark, CRLF line ends and double-quoted fields and headers.
+
+numpy parses the numbers (``np.loadtxt`` on one block of rows at a time, after the bytes
+of the block are brought to the plain dialect: quotes dropped, decimal commas made
+points); what is written here is the row index — a single vectorised pass over the bytes
+finds where every block of rows starts, so any block can be parsed again later without
+holding the file in memory — and, when numpy refuses a block, the search for the first
+bad cell, so the error names its row and column.
 """
 
 from __future__ import annotations
 
+import csv
 import io
 import re
 
@@ -19,18 +31,63 @@ import numpy as np
 from hhcctl.errors import FormatError, InputError
 from hhcctl.formats.daq.sources import SourceChannel, Timebase, TimeSource, qualified_names
 
-__all__ = ["CsvSource", "TIME_COLUMNS", "split_name_unit"]
+__all__ = ["CsvSource", "TIME_COLUMNS", "split_name_unit", "DELIMITERS", "detect_dialect"]
 
 #: Column names taken as the time column (compared without case and unit).
-TIME_COLUMNS = ("time", "t", "time_s")
+TIME_COLUMNS = ("time", "t", "time_s", "zeit")
+#: Delimiters tried, in order of preference, and how the options name them.
+DELIMITERS = {";": ";", "tab": "\t", "\\t": "\t", "\t": "\t", ",": ","}
 _NAME_UNIT = re.compile(r"^\s*(.*?)\s*(?:\[\s*(.*?)\s*\])?\s*$")
+_COMMA_NUMBER = re.compile(r"^\s*[+-]?(\d+,\d*|,\d+)([eE][+-]?\d+)?\s*$")
+_POINT_NUMBER = re.compile(r"^\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")
+_QUOTED = re.compile(rb'"([^"]*)"')
 _SCAN_BYTES = 16 << 20
+_SNIFF_BYTES = 64 << 10
+_SNIFF_ROWS = 20
 
 
 def split_name_unit(text: str) -> tuple[str, str]:
     """``"Z1 [N]"`` -> ``("Z1", "N")``; a column without brackets has unit ``""``."""
     m = _NAME_UNIT.match(text.strip().strip('"'))
     return m.group(1), (m.group(2) or "")
+
+
+def _fields(line: str, delim: str) -> list[str]:
+    return next(csv.reader([line], delimiter=delim, quotechar='"'), [])
+
+
+def _is_number(field: str, decimal: str) -> bool:
+    return bool((_COMMA_NUMBER if decimal == "," else _POINT_NUMBER).match(field))
+
+
+def detect_dialect(lines: list[str], delimiter: str | None = None,
+                   decimal: str | None = None) -> tuple[str, str]:
+    """Delimiter and decimal mark of a CSV from its header and first data lines.
+
+    Parameters
+    ----------
+    lines : list of str
+        The header line, then the next lines (a unit row, data rows).
+    delimiter, decimal : str, optional
+        Given by the user: kept as they are.
+
+    Returns
+    -------
+    (delimiter, decimal)
+    """
+    if delimiter is None:
+        delimiter = ","
+        for d in (";", "\t", ","):
+            counts = {len(_fields(ln, d)) for ln in lines[:_SNIFF_ROWS] if ln.strip()}
+            if len(counts) == 1 and counts.pop() > 1:
+                delimiter = d
+                break
+    if decimal is None:
+        cells = [f for ln in lines[1:_SNIFF_ROWS] for f in _fields(ln, delimiter)]
+        comma = sum(bool(_COMMA_NUMBER.match(f)) for f in cells)
+        decimal = "," if comma and comma >= sum(bool(_POINT_NUMBER.match(f)) and "." in f
+                                                for f in cells) else "."
+    return delimiter, decimal
 
 
 class CsvSource(TimeSource):
@@ -44,35 +101,90 @@ class CsvSource(TimeSource):
         Name of the time column (s); by default the first of :data:`TIME_COLUMNS`.
     sample_rate : float, optional
         Hz, when the file has no time column.
+    delimiter : str, optional
+        ``","``, ``";"`` or ``"tab"``; detected by default.
+    decimal : str, optional
+        ``"."`` or ``","``; detected by default.
+
+    Attributes
+    ----------
+    dialect : dict
+        What was found or given: ``delimiter``, ``decimal``, ``detected`` (which of the
+        two were detected), ``bom``, ``crlf``, ``quoted``, ``comment_lines``,
+        ``unit_row``; the importer writes it into the header.
 
     Raises
     ------
     InputError
-        No header, no time column and no rate, an unknown ``time_column``.
+        No header, no time column and no rate, an unknown ``time_column``, a bad
+        ``delimiter`` or ``decimal``.
     FormatError
-        A row that is not numbers.
+        A cell that is not a number (the message names its row and column).
     """
 
     format = "csv"
 
     def __init__(self, path: str, time_column: str | None = None,
-                 sample_rate: float | None = None):
+                 sample_rate: float | None = None, delimiter: str | None = None,
+                 decimal: str | None = None):
         super().__init__(path)
         # The row index is built on the block grid, so the grid is fixed before the scan.
         from hhcctl.formats.daq import sources
         self.block_samples = sources.BLOCK_SAMPLES
+        if delimiter is not None and delimiter not in DELIMITERS:
+            raise InputError(f"--delimiter {delimiter!r}: one of ',', ';', 'tab'", self.path)
+        if decimal is not None and decimal not in (".", ","):
+            raise InputError(f"--decimal {decimal!r}: '.' or ','", self.path)
+        given = {"delimiter": delimiter is not None, "decimal": decimal is not None}
+        delimiter = None if delimiter is None else DELIMITERS[delimiter]
         with open(self.path, "rb") as f:
-            head = f.readline()
-            self._data_start = f.tell()
-        try:
-            text = head.decode("utf-8-sig").rstrip("\r\n")
-        except UnicodeDecodeError:
-            raise FormatError("not a CSV text file (the first line is not UTF-8)", self.path,
-                              fault="csv") from None
-        self._delim = max((",", ";", "\t"), key=text.count)
-        cols = [split_name_unit(c) for c in text.split(self._delim)]
+            head = f.read(_SNIFF_BYTES)
+        bom = head.startswith(b"\xef\xbb\xbf")
+        raw_lines = head.split(b"\n")
+        if len(raw_lines) > 1 and len(head) == _SNIFF_BYTES:
+            raw_lines = raw_lines[:-1]  # the last one may be cut
+        lines, offsets, pos = [], [], 0
+        for i, rl in enumerate(raw_lines):
+            offsets.append(pos)
+            pos += len(rl) + 1
+            try:
+                lines.append(rl.decode("utf-8-sig" if i == 0 else "utf-8").rstrip("\r"))
+            except UnicodeDecodeError:
+                raise FormatError(f"line {i + 1} is not UTF-8 text", self.path,
+                                  fault="csv") from None
+        first = 0
+        while first < len(lines) and (lines[first].lstrip().startswith("#")
+                                      or not lines[first].strip()):
+            first += 1
+        if first >= len(lines) - 1:
+            raise FormatError("no header row of 'name [unit]' columns and data rows",
+                              self.path, fault="csv")
+        self._delim, self._decimal = detect_dialect(lines[first:], delimiter, decimal)
+        if self._delim == self._decimal and b'"' not in head:
+            raise InputError(f"the delimiter and the decimal mark are both "
+                             f"{self._delim!r}: give --delimiter or --decimal", self.path)
+        header = _fields(lines[first], self._delim)
+        cols = [split_name_unit(c) for c in header]
         if len(cols) < 2 or any(not n for n, _ in cols):
-            raise FormatError("no header row of 'name [unit]' columns", self.path, fault="csv")
+            raise FormatError(f"line {first + 1}: no header row of 'name [unit]' columns "
+                              f"(delimiter {self._delim!r})", self.path, fault="csv")
+        data_line = first + 1
+        units = _fields(lines[data_line], self._delim) if data_line < len(lines) else []
+        unit_row = (len(units) == len(cols) and any(u.strip() for u in units)
+                    and not any(_is_number(u, self._decimal) for u in units))
+        if unit_row:
+            cols = [(n, u or w.strip().strip("[]").strip()) for (n, u), w in zip(cols, units)]
+            data_line += 1
+        if data_line >= len(offsets):
+            raise InputError("fewer than two data rows", self.path)
+        self._data_start = offsets[data_line]
+        self._first_line = data_line + 1  # 1-based line number of data row 0
+        self._quoted = b'"' in head[self._data_start:]
+        self.dialect = {"delimiter": "tab" if self._delim == "\t" else self._delim,
+                        "decimal": self._decimal,
+                        "detected": [k for k, v in given.items() if not v],
+                        "bom": bom, "crlf": b"\r\n" in head, "quoted": b'"' in head,
+                        "comment_lines": first, "unit_row": unit_row}
         names = [n for n, _ in cols]
         if time_column is not None:
             if time_column not in names:
@@ -83,6 +195,7 @@ class CsvSource(TimeSource):
             lower = [n.lower() for n in names]
             hits = [lower.index(t) for t in TIME_COLUMNS if t in lower]
             self._time_col = hits[0] if hits else None
+        self._names = names
         self._block_offsets = self._index_rows()
         n = int(self._n_rows)
         if n < 2:
@@ -131,6 +244,37 @@ class CsvSource(TimeSource):
         self._n_rows = rows
         return np.asarray(offsets[:-(-rows // B) or 1], dtype=np.int64)
 
+    def _plain(self, raw: bytes) -> bytes:
+        """A block's bytes in the plain dialect: no quotes, decimal points."""
+        if self._decimal == "," and self._delim == ",":
+            # only a quoted field can hold a decimal comma here
+            return _QUOTED.sub(lambda m: m.group(1).replace(b",", b"."), raw)
+        if self._quoted:
+            raw = raw.replace(b'"', b"")
+        if self._decimal == ",":
+            raw = raw.replace(b",", b".")
+        return raw
+
+    def _bad_cell(self, text: str, i0: int) -> str:
+        """Where numpy's refusal is: the first row and column that is not a number."""
+        body = text[:-1] if text.endswith("\n") else text
+        for j, line in enumerate(body.split("\n")):
+            line = line.rstrip("\r")
+            row = self._first_line + i0 + j
+            if not line.strip():
+                return f"row {row}: an empty line inside the data"
+            cells = line.split(self._delim)
+            if len(cells) != self._ncols:
+                return f"row {row}: {len(cells)} columns, the header has {self._ncols}"
+            for c, cell in enumerate(cells):
+                try:
+                    float(cell)
+                except ValueError:
+                    where = f"row {row}, column {c + 1} ({self._names[c]})"
+                    return (f"{where}: an empty cell" if not cell.strip()
+                            else f"{where}: {cell.strip()!r} is not a number")
+        return f"rows {self._first_line + i0}..: not numbers"
+
     def _block_array(self, k: int) -> np.ndarray:
         if self._parsed is not None and self._parsed[0] == k:
             return self._parsed[1]
@@ -141,15 +285,18 @@ class CsvSource(TimeSource):
             f.seek(start)
             raw = f.read() if stop is None else f.read(stop - start)
         try:
-            arr = np.loadtxt(io.StringIO(raw.decode("utf-8")), delimiter=self._delim,
-                             ndmin=2, dtype=np.float64)
-        except (ValueError, UnicodeDecodeError) as exc:
-            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise FormatError(f"rows {i0 + 2}..{i1 + 1}: not numbers ({msg})", self.path,
-                              fault="csv") from None
+            text = self._plain(raw).decode("utf-8")
+        except UnicodeDecodeError:
+            raise FormatError(f"rows {self._first_line + i0}..{self._first_line + i1 - 1}: "
+                              "not UTF-8 text", self.path, fault="csv") from None
+        try:
+            arr = np.loadtxt(io.StringIO(text), delimiter=self._delim, ndmin=2,
+                             dtype=np.float64)
+        except ValueError:
+            raise FormatError(f"{self._bad_cell(text, i0)} (delimiter {self._delim!r}, "
+                              f"decimal {self._decimal!r})", self.path, fault="csv") from None
         if arr.shape != (i1 - i0, self._ncols):
-            raise FormatError(f"rows {i0 + 2}..{i1 + 1}: expected {self._ncols} columns, got "
-                              f"{arr.shape[1]}", self.path, fault="csv")
+            raise FormatError(self._bad_cell(text, i0), self.path, fault="csv")
         self._parsed = (k, arr)
         return arr
 

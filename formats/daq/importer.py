@@ -74,6 +74,9 @@ class ImportSettings:
         Hz, for a CSV without a time column.
     revs_per_chunk : int
         Revolutions resampled and written at a time.
+    delimiter, decimal : str or None
+        CSV: the delimiter (``,`` ``;`` ``tab``) and decimal mark (``.`` ``,``) when not
+        the detected ones.
     rotor_hz : float or None
         The rotor's nominal speed, Hz (``--rotor-hz``; overrides the map's
         ``rotor.nominal_hz``): the tacho must show it within the header's tolerance.
@@ -93,6 +96,8 @@ class ImportSettings:
     sample_rate: float | None = None
     revs_per_chunk: int = 128
     rotor_hz: float | None = None
+    delimiter: str | None = None
+    decimal: str | None = None
 
 
 @dataclass
@@ -262,7 +267,8 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
 
     from hhcctl.formats.opening import open_time_source
 
-    with open_time_source(path, time_column=s.time_column, sample_rate=s.sample_rate) as src, \
+    with open_time_source(path, time_column=s.time_column, sample_rate=s.sample_rate,
+                          delimiter=s.delimiter, decimal=s.decimal) as src, \
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="hhcctl-sha256") as hasher:
         # The source is a regular file now (open_time_source checked it). Its sha256 (for
         # the header) is read in a thread while the tacho and the azimuth are worked out:
@@ -499,6 +505,7 @@ def _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor, con
                      "map": Path(imap.path).name if imap.path else None,
                      "map_sha256": file_sha256(imap.path) if imap.path else None,
                      "time_column": s.time_column, "sample_rate": s.sample_rate,
+                     "csv": getattr(src, "dialect", None),
                      "rotor_hz": s.rotor_hz,
                      "nominal_hz_from": ("--rotor-hz" if s.rotor_hz is not None
                                          else "map" if "nominal_hz" in imap.rotor

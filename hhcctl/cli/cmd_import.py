@@ -35,10 +35,14 @@ __all__ = ["import_cmd"]
 @click.option("--time-column", help="CSV: the time column in s (default time, t or time_s).")
 @click.option("--sample-rate", type=FiniteFloat(0.0, 1e9, min_open=True),
               help="Hz, for a CSV without a time column.")
+@click.option("--delimiter", type=click.Choice([",", ";", "tab"]),
+              help="CSV: the field delimiter (default: detected from the content).")
+@click.option("--decimal", type=click.Choice([".", ","]),
+              help="CSV: the decimal mark (default: detected; ',' for German-locale exports).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document.")
 def import_cmd(sources, tacho, output, pulse_azimuth_deg, pulses_per_rev, tacho_level, edge,
                channels, map_path, samples_per_rev, test_point, controls_path, time_column,
-               sample_rate, rotor_hz, as_json):
+               sample_rate, rotor_hz, delimiter, decimal, as_json):
     """Resample time-sampled DAQ SOURCES onto S samples per revolution (see docs/import.md).
 
     A source that cannot be imported is reported on stderr and the others are still
@@ -52,7 +56,7 @@ def import_cmd(sources, tacho, output, pulse_azimuth_deg, pulses_per_rev, tacho_
         tacho_level=tacho_level, edge=edge, channels=parse_channels_option(channels),
         map_path=map_path, samples_per_rev=samples_per_rev, test_point=test_point,
         controls_path=controls_path, time_column=time_column, sample_rate=sample_rate,
-        rotor_hz=rotor_hz)
+        rotor_hz=rotor_hz, delimiter=delimiter, decimal=decimal)
     if not output:
         raise InputError("-o: the output name is empty")
     out = Path(output)
