@@ -42,6 +42,7 @@ values: ``docs/plant.md``.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -186,7 +187,17 @@ class ElasticRotorModel:
         self.nf = int(rotor.flap_modes)
         if not 2 <= self.nf <= 4:
             raise InputError(f"rotor.flap_modes must be 2..4, got {rotor.flap_modes}")
-        self.blades = [self._build_blade(i) for i in range(nb)]
+        # Blades of one design (mass, chordwise c.g., flap stiffness) share their modes,
+        # generalised matrices and factorised operators: built once per design (the four
+        # identical S4 blades cost one build); the tab and the imbalance mass are each
+        # blade's own and cheap.
+        designs: dict = {}
+        self.blades = []
+        for i in range(nb):
+            key = self._design_key(i)
+            if key not in designs:
+                designs[key] = self._build_design(i)
+            self.blades.append(self._with_own_terms(designs[key], i))
         ds = dissimilarity
         self._identical = all(len(set(getattr(ds, name))) == 1 for name in (
             "pitch_error_deg", "tab_deg", "imbalance_kg", "imbalance_radius_m", "mass_scale",
@@ -206,7 +217,24 @@ class ElasticRotorModel:
         self.c1 = np.full(n_psi, zeta_psi)
 
     # ------------------------------------------------------------------ blades
-    def _build_blade(self, i: int) -> _Blade:
+    def _design_key(self, i: int) -> tuple:
+        """What a blade's modes and operators depend on: (mass scale, c.g. offset, flap
+        stiffness scale) of blade i."""
+        ds = self.dissimilarity
+        return (float(ds.mass_scale[i]), float(ds.cg_offset_m[i]), float(ds.flap_stiffness_scale[i]))
+
+    def _with_own_terms(self, design: _Blade, i: int) -> _Blade:
+        """Blade i: its design's shared arrays (never modified after the build) plus its own
+        trim tab and imbalance mass."""
+        ds = self.dissimilarity
+        bl = copy.copy(design)
+        bl.tab = math.radians(ds.tab_deg[i] * ds.tab_effectiveness) * self.tab_mask
+        bl.tab_moment = (-ds.tab_moment_per_rad * math.radians(ds.tab_deg[i])
+                         * self.tab_mask)
+        bl.dm = ds.imbalance_kg[i] * ds.imbalance_radius_m[i]
+        return bl
+
+    def _build_design(self, i: int) -> _Blade:
         nf = self.nf
         nd = nf + 1
         rp, ds = self.rotor, self.dissimilarity
@@ -296,10 +324,7 @@ class ElasticRotorModel:
         # (the LU solve's call overhead was a tenth of a slewing revolution's cost); the
         # operator is well conditioned, so the results agree with the LU's to rounding.
         bl.inv = np.linalg.inv(bl.system)
-        bl.tab = math.radians(ds.tab_deg[i] * ds.tab_effectiveness) * self.tab_mask
-        bl.tab_moment = (-ds.tab_moment_per_rad * math.radians(ds.tab_deg[i])
-                         * self.tab_mask)
-        bl.dm = ds.imbalance_kg[i] * ds.imbalance_radius_m[i]
+        bl.design = self._design_key(i)
         return bl
 
     def _system_matrix(self, bl: _Blade) -> np.ndarray:
@@ -387,10 +412,12 @@ class ElasticRotorModel:
         sel[np.arange(N), np.arange(N) * nr + j] = 1.0
         wq = self.w * R * self.q_lift / self.omega ** 2
         wt = self.w * R / self.omega ** 2 * rp.ac_offset_m * self.q_lift
-        p_blocks = []
+        p_by_design: dict = {}
+        ak = self.lift_gain.T[:, :, None] * self.kus                      # (Nr, N, N)
         for bl in self.blades:
+            if bl.design in p_by_design:
+                continue
             bmat = np.zeros((nd * N, N, nr))
-            ak = self.lift_gain.T[:, :, None] * self.kus                  # (Nr, N, N)
             for k in range(nd):
                 coef = wq * bl.phi_a[k] if k < nf else wt * bl.tor_a
                 bmat[k * N:(k + 1) * N] = -np.transpose(coef[:, None, None] * ak, (1, 2, 0))
@@ -402,8 +429,9 @@ class ElasticRotorModel:
                                            - self.mu * np.diag(self.cos_psi) * bl.dphi_a[k, j])
             e[:, nf * N:] = (np.diag(self.ut[:, j]) * bl.tor_a[j]
                             + 0.5 * self.c_over_r * bl.tor_a[j] * d1)
-            p_blocks.append(self.gamma_gain * self.pg[:, j, None]
-                            * (self.wag[j] @ e @ x - self.kus[j] @ sel))
+            p_by_design[bl.design] = (self.gamma_gain * self.pg[:, j, None]
+                                      * (self.wag[j] @ e @ x - self.kus[j] @ sel))
+        p_blocks = [p_by_design[bl.design] for bl in self.blades]
         m = np.zeros((nb * N, nb * N))
         for b in range(nb):
             for d in range(nb):

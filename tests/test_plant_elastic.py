@@ -406,3 +406,22 @@ def test_apparent_mass_with_wagner_is_theodorsen():
         assert moment == pytest.approx(moment_th, rel=1e-12)
     # At k = 2 the apparent mass is most of the lift: leaving it out would fail the check.
     assert abs(nc) > 0.5 * abs(lift_th)
+
+
+def test_blades_of_one_design_are_built_once_and_equal_their_own_build():
+    # Issue 22: identical blades share one build of their modes and factorised operators;
+    # what they share is bit for bit what each blade's own build gives, and blades of
+    # another design (the tracking rotor's) still get their own.
+    s4 = load_scenario("hart2-forward-flight")
+    m = ElasticRotorModel(dataclasses.replace(s4.rotor, wake="none"), s4.condition, s4.dissimilarity)
+    assert all(bl.inv is m.blades[0].inv for bl in m.blades)
+    own = m._build_design(2)
+    for name in ("inv", "mass", "stiff", "phi_a", "tor_a", "lag_op", "u_m"):
+        np.testing.assert_array_equal(getattr(m.blades[2], name), getattr(own, name))
+    trk = load_scenario("paper-hover-tracking")
+    mt = ElasticRotorModel(trk.rotor, trk.condition, trk.dissimilarity)
+    assert len({id(bl.inv) for bl in mt.blades}) == 3          # blades 1 and 4 are one design
+    own = mt._build_design(1)
+    np.testing.assert_array_equal(mt.blades[1].inv, own.inv)
+    np.testing.assert_array_equal(mt.blades[3].tab, mt._with_own_terms(own, 3).tab)
+    assert mt.blades[1].tab.max() > 0 and mt.blades[0].tab.max() == 0    # own tab kept
