@@ -50,7 +50,7 @@ import numpy as np
 from hhcctl.errors import InputError, SolverError
 from hhcctl.hil.blade_modes import BeamProperties, rotating_modes
 from hhcctl.hil.controls import blade_pitch_rad
-from hhcctl.hil.inflow import apparent_mass, gain_matrix
+from hhcctl.hil.inflow import gain_matrix
 from hhcctl.hil.rotor import _fourier_derivatives
 from hhcctl.hil.unsteady_aero import KUSSNER, WAGNER, ApparentMass, prandtl_glauert
 
@@ -762,8 +762,3 @@ class ElasticRotorModel:
         """Hub loads over one revolution at the converged inflow: ((6, n_psi), states)."""
         s = self.solve_inflow(u)
         return self.hub_time(u, s), s
-
-    def inflow_time_constant(self, state) -> float:
-        """Slowest Pitt-Peters time constant, revolutions."""
-        ev = np.linalg.eigvals(apparent_mass() @ gain_matrix(self.mu, self.inflow_fs + state[0], state[0]))
-        return float(np.max(np.abs(ev))) / (2 * np.pi)

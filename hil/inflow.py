@@ -7,7 +7,8 @@ ch. 10)::
 
     [M] d/dpsi [l0, ls, lc] + [L]^-1 [l0, ls, lc] = [C_T, C_R, C_P]
 
-with the apparent-mass matrix ``M = diag(128/(75 pi), 64/(45 pi), 64/(45 pi))`` and the
+with the apparent-mass matrix ``M = diag(128/(75 pi), 16/(45 pi), 16/(45 pi))`` (Pitt and
+Peters 1981; Peters and HaQuang 1988 eq. 4, signs of the moment terms aside) and the
 gain matrix ``L = Lt diag(1/V_T, 1/V, 1/V)``::
 
     Lt = [[1/2,                  0,               15 pi/64 tan(chi/2)],
@@ -25,7 +26,10 @@ momentum theory, ``l0 = C_T / (2 lambda)``.
 The rotor's periodic solution uses the steady form (``[L]^-1 lambda = C``: the states
 are constant in the fixed frame for a steadily loaded rotor; the N_b/rev fluctuation of
 the disc loading is left out, as in a quasi-steady Pitt-Peters trim). The apparent mass
-gives the inflow's time constant for the plant's transient (:func:`time_constants`).
+enters nothing the plant computes: its transient after a control change is the actuator
+slew and the first flap mode's decay (``hil/plant.py``), and the inflow follows the
+loads without lag. :func:`time_constants` gives the inflow's own time constants, the
+size of what that leaves out (docs/plant.md, "Plant dynamics").
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ __all__ = ["gain_matrix", "apparent_mass", "time_constants", "steady_inflow"]
 
 def apparent_mass() -> np.ndarray:
     """Pitt-Peters apparent-mass matrix M (dimensionless)."""
-    return np.diag([128.0 / (75.0 * math.pi), 64.0 / (45.0 * math.pi), 64.0 / (45.0 * math.pi)])
+    return np.diag([128.0 / (75.0 * math.pi), 16.0 / (45.0 * math.pi), 16.0 / (45.0 * math.pi)])
 
 
 def gain_matrix(mu: float, lam_total, lam0):
@@ -58,7 +62,12 @@ def gain_matrix(mu: float, lam_total, lam0):
 
 
 def time_constants(mu: float, lam_total: float, lam0: float) -> np.ndarray:
-    """Time constants of the three inflow states, rad of azimuth (eigenvalues of M L)."""
+    """Time constants of the three inflow states, rad of azimuth (eigenvalues of M L).
+
+    From ``M lambda' + L^-1 lambda = C``: the modes of ``lambda' = -(M L)^-1 lambda`` decay
+    with time constants equal to the eigenvalues of ``M L``. In hover ``L`` is diagonal and
+    they are ``128/(75 pi) / (2 lambda)`` and ``16/(45 pi) / lambda`` (twice).
+    """
     ev = np.linalg.eigvals(apparent_mass() @ gain_matrix(mu, lam_total, lam0))
     return np.sort(np.abs(ev.real))[::-1]
 

@@ -251,6 +251,20 @@ def test_pitt_peters_gain_matrix_in_hover_is_momentum_theory():
     assert g[0, 2] == pytest.approx(0.0, abs=1e-12)
 
 
+def test_pitt_peters_time_constants_in_hover():
+    # Pitt and Peters (1981), Peters and HaQuang (1988): apparent masses 128/(75 pi) for the
+    # mean state and 16/(45 pi) for the moment states; in hover L = diag(1/(2 lam), 1/lam,
+    # 1/lam), so the time constants (rad) are 0.2716/lam and 0.1132/lam (twice).
+    from hhcctl.hil.inflow import time_constants
+
+    lam = 0.0317
+    tc = time_constants(0.0, lam, lam)
+    expected = np.array([128 / (75 * math.pi) / (2 * lam), 16 / (45 * math.pi) / lam,
+                         16 / (45 * math.pi) / lam])
+    np.testing.assert_allclose(tc, expected, rtol=8 * np.finfo(float).eps)
+    assert tc[0] / tc[1] == pytest.approx(2.4, rel=1e-12)       # 128/150 over 16/45
+
+
 def test_cli_plant_fanplot(tmp_path):
     from click.testing import CliRunner
 
