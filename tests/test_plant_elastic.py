@@ -42,6 +42,46 @@ def test_rotating_uniform_beam_matches_published_frequencies(speed):
         assert (w[0] ** 2 - 3.5160 ** 2) == pytest.approx(1.193, abs=0.003)
 
 
+def _rotating_beam_determinant(w, speed, offset):
+    """Clamped-free uniform beam (EI = m = 1, length 1, root at `offset` from the axis)
+    rotating at `speed`: the tip boundary determinant at frequency w, by shooting the
+    equation (EI w'')'' - (T w')' = m w^2 w, T(r) = speed^2 ((offset + 1)^2 - r^2) / 2."""
+    from scipy.integrate import solve_ivp
+
+    tip = offset + 1.0
+
+    def rhs(r, y):
+        tension = 0.5 * speed ** 2 * (tip ** 2 - r ** 2)
+        # y = (w, w', M = EI w'', Q = M' - T w'): Q' = m w^2 w at every station
+        return [y[1], y[2], y[3] + tension * y[1], w ** 2 * y[0]]
+
+    ends = [solve_ivp(rhs, (offset, tip), y0, method="DOP853", rtol=1e-12, atol=1e-14).y[2:, -1]
+            for y0 in ([0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0])]
+    return float(np.linalg.det(np.array(ends).T))
+
+
+@pytest.mark.parametrize("speed,offset", [(5.0, 0.2), (12.0, 0.1), (3.0, 1.0)])
+def test_rotating_beam_with_a_hub_offset_matches_a_shooting_solution(speed, offset):
+    # The blade's beam starts at beam_root = 0.075 R from the shaft: the centrifugal tension
+    # includes the offset. Known answer: the eigenvalues of the beam equation found by
+    # shooting (scipy DOP853 at 1e-12, root by brentq), an independent method. Hermite cubic
+    # elements converge as h^4: 20 elements agree with the published no-offset values to
+    # 2e-6 (second mode, test above), so 1e-5 bounds the discretisation here too.
+    from scipy.optimize import brentq
+
+    beam = BeamProperties(root_m=offset, tip_m=offset + 1.0, mass_per_length=1.0, ei_flap=1.0,
+                          ei_lag=1.0, gj=1.0, torsion_inertia=1.0, n_elements=20)
+    fe = rotating_modes(beam, speed, n_flap=2).flap_hz * 2 * np.pi
+    for w in fe:
+        exact = brentq(_rotating_beam_determinant, 0.99 * w, 1.01 * w, args=(speed, offset),
+                       xtol=1e-12 * w)
+        assert w == pytest.approx(exact, rel=1e-5)
+    # the offset is not negligible: the same beam at the axis is at least 3 % softer
+    at_axis = BeamProperties(root_m=0.0, tip_m=1.0, mass_per_length=1.0, ei_flap=1.0, ei_lag=1.0,
+                             gj=1.0, torsion_inertia=1.0, n_elements=20)
+    assert fe[0] > 1.03 * rotating_modes(at_axis, speed, n_flap=1).flap_hz[0] * 2 * np.pi
+
+
 def test_lag_and_torsion_rotating_relations():
     # Lag: omega_lag^2 = omega_flap^2 - Omega^2 for equal stiffness (the in-plane
     # centrifugal term); torsion of a uniform clamped-free bar: (pi/2)^2 GJ/(I L^2) + Omega^2.
@@ -111,25 +151,26 @@ def _hover_model(theta, **kw):
 def test_hover_thrust_and_power_match_momentum_theory(physics):
     # Also with the compressible lift slope and the apparent-mass loads (the scenarios'
     # physics): momentum theory and the profile power hold whatever the section's slope.
+    # The hub torque is the rotor's own (in-plane airloads, lag and Coriolis terms at the
+    # root, summed over the blades); with uniform inflow its power is exactly the ideal
+    # induced power T lambda Omega R = T^1.5 / sqrt(2 rho A) (the lift tilted by the inflow
+    # angle) plus the profile power rho A (Omega R)^3 sigma c_d0 (B^4 - x0^4) / 8 (the Gauss
+    # stations integrate x^3 exactly). What is left is the inflow iteration's stop, 1e-12 in
+    # lambda: a relative error of 1e-12 / lambda in the induced power (times 3, margin).
     for theta in (4.0, 8.0):
         model, rp = _hover_model(theta, **physics)
         u = np.zeros(n_applied(4))
         u[0] = theta
         hub, state = model.steady_hub(u)
         t = hub[2].mean()
-        lam = state[0]
-        # Momentum theory: uniform inflow lambda = sqrt(C_T / 2) (Pitt-Peters in hover).
-        ct = t / (rp.air_density * model.disc_area * model.tip_speed ** 2)
-        assert lam == pytest.approx(math.sqrt(ct / 2), rel=1e-9)
-        # Power = ideal induced power + blade-element profile power (uniform inflow).
         p_ideal = t ** 1.5 / math.sqrt(2 * rp.air_density * model.disc_area)
         sigma = rp.solidity
         x0, b = rp.root_cutout, rp.tip_loss
         p_prof = (rp.air_density * model.disc_area * model.tip_speed ** 3 * sigma * rp.cd0 / 8
                   * (b ** 4 - x0 ** 4))
         power = -hub[5].mean() * rp.omega
-        assert power == pytest.approx(p_ideal + p_prof, rel=0.01)
-        assert t > 500
+        assert power == pytest.approx(p_ideal + p_prof, rel=3e-12 / state[0])
+        assert p_prof > 0.1 * p_ideal and t > 500          # both terms matter
 
 
 def test_periodic_solution_converges_with_the_azimuth_grid():
@@ -183,9 +224,25 @@ def test_second_order_radial_terms_are_all_kept():
 def test_s4_vibration_level_and_nonlinear_response():
     p = RotorPlant("hart2-forward-flight")
     h = p.steady_harmonics()
-    fz4 = math.hypot(h["Fz.4c"], h["Fz.4s"])
     assert h["Fz.0"] > 4000
-    assert fz4 > 0.003 * h["Fz.0"]                       # see docs/plant.md for the level
+    # The level itself cannot be pinned (docs/plant.md: its sensitivity to what is not known,
+    # `hhcctl plant sensitivity`); what must hold is how it is made. Identical blades: the
+    # fixed-frame 4/rev Fz is N_b times one blade's rotating 4/rev root shear (the 1..3/rev
+    # cancel), then the stand mode's H(4). Same converged states, so rounding only: a DFT of
+    # 64 samples of the blades' shear (each about Fz/4), 64 eps of the thrust.
+    m = p.model.rotor
+    u = p._u
+    state = m.solve_inflow(u)
+    shear = m.blade_loads(u, state)["shear_z"][0]
+    e4 = np.exp(-4j * m.psi) * 2 / m.n_psi
+    fz = m.hub_time(u, state)[2]
+    for n in (1, 2, 3):
+        assert abs(np.exp(-1j * n * m.psi) @ fz) * 2 / m.n_psi < 64 * np.finfo(float).eps * h["Fz.0"]
+    h4 = p.model.balance.stand_gain(4, p.scenario.rotor.nominal_hz)
+    hub = p.model.hub(u, state)
+    np.testing.assert_allclose(hub[2, 7] - 1j * hub[2, 8], h4 * 4 * (e4 @ shear),
+                               rtol=0, atol=64 * np.finfo(float).eps * h["Fz.0"])
+    assert abs(4 * (e4 @ shear)) > 1.0                   # newtons: a real 4/rev, not rounding
     out = ["Fz.4c", "Fz.4s", "Mx.4c", "Mx.4s", "My.4c", "My.4s"]
     t0 = jacobian("hart2-forward-flight", p.controls, out, mode="hhc")
     c = p.controls
@@ -392,11 +449,60 @@ def test_compressible_hover_thrust_is_blade_element_theory_with_prandtl_glauert(
     assert hub[2].mean() > 1.05 * inc.steady_hub(u)[0][2].mean()
 
 
-def test_apparent_mass_with_wagner_is_theodorsen():
-    # A 2-D section in harmonic pitch (about the quarter chord) and plunge: the model's
-    # section loads -- circulatory lift on the 3/4-chord upwash through Jones' Wagner
-    # approximation, plus ApparentMass -- against Theodorsen's complete solution (h down,
-    # elastic axis a = -1/2, Bisplinghoff-Ashley-Halfman ch. 5), C(k) from Hankel functions.
+def _stiff_blade_section_lift(n: int, stiffening: float):
+    """Blade 1's section lift harmonic n (complex, N/m, per station) and its stations x, for
+    a 0.5 deg n/rev pitch in hover on blades stiffened in flap and torsion."""
+    rp = dataclasses.replace(RotorParameters(), model="elastic", compressibility=True,
+                             noncirculatory=True, ei_flap=393.0 * stiffening,
+                             gj=112.0 * stiffening)
+    m = ElasticRotorModel(rp, FlightCondition(), Dissimilarity())
+    u = np.zeros(n_applied(4))
+    u[0] = 6.0
+    u[7 + 2 * (n - 2)] = 0.5                                 # theta_nc, rotating frame
+    state = m.solve_inflow(u)
+    lift = m._solve_blade(m.blades[0], m.blade_pitch(u)[0], m.inflow(state))[2]
+    return 2.0 / m.n_psi * (np.exp(-1j * n * m.psi) @ lift), m.r, rp
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_stiff_blade_in_hover_lifts_as_jones_plus_apparent_mass(n):
+    # Issue 25: the rotor's own path (pitch input, blade solve on the collocation grid with
+    # the periodic Wagner/Kuessner operators, Pitt-Peters inflow) against the closed form of a
+    # section in harmonic pitch about its quarter chord at V = Omega R x, k = n b / (R x):
+    # circulatory lift 1/2 rho c a V^2 / sqrt(1 - M^2) C_J(k) (1 + i k) theta (3/4-chord
+    # upwash; Jones: C_J = 1 - 0.165 ik/(ik + 0.0455) - 0.335 ik/(ik + 0.3)), plus Theodorsen's
+    # apparent mass pi rho V^2 b (i k - k^2/2) theta. The uniform hover inflow has no n/rev.
+    # A real blade deflects; the stiffened one's elastic upwash falls as 1/stiffness, so the
+    # error of two stiffenings extrapolates (Richardson) to the rigid section's.
+    coarse, x, rp = _stiff_blade_section_lift(n, 1e5)
+    fine, _, _ = _stiff_blade_section_lift(n, 1e6)
+    b, R = rp.chord_m / 2, rp.radius_m
+    k = n * b / (R * x)
+    assert k.min() < 0.16 and k.max() > 0.27                 # k 0.06..0.68 over n = 2..5
+    v = rp.omega * R * x
+    mach = v / rp.speed_of_sound_m_s
+    c_j = 1 - 0.165 * 1j * k / (1j * k + 0.0455) - 0.335 * 1j * k / (1j * k + 0.3)
+    theta = math.radians(0.5)
+    expected = theta * v ** 2 * (0.5 * rp.air_density * rp.chord_m * rp.lift_slope
+                                 / np.sqrt(1 - mach ** 2) * c_j * (1 + 1j * k)
+                                 + math.pi * rp.air_density * b * (1j * k - k ** 2 / 2))
+    r_coarse, r_fine = coarse / expected, fine / expected
+    # the issue's figures at the stiffer blade: 1e-4 in amplitude, 0.01 deg in phase
+    assert np.max(np.abs(np.abs(r_fine) - 1)) < 1e-4
+    assert np.max(np.abs(np.degrees(np.angle(r_fine)))) < 0.01
+    # and the residual is the elastic upwash alone: ten times stiffer, ten times smaller
+    # (to 1 %), leaving the rigid section's error at the solve's rounding
+    err_c, err_f = np.abs(r_coarse - 1), np.abs(r_fine - 1)
+    np.testing.assert_allclose(err_c / err_f, 10.0, rtol=0.01)
+    rigid = r_fine + (r_fine - r_coarse) / 9.0
+    assert np.max(np.abs(rigid - 1)) < 0.01 * np.max(err_f)
+
+
+def test_apparent_mass_moment_is_theodorsens():
+    # ApparentMass.moment against Theodorsen's non-circulatory moment about the quarter chord
+    # (elastic axis a = -1/2, plunge h down, Bisplinghoff-Ashley-Halfman ch. 5) in harmonic
+    # pitch and plunge. The lift is checked end to end through the rotor's own blade solve
+    # (test_stiff_blade_in_hover_lifts_as_jones_plus_apparent_mass).
     from hhcctl.hil.unsteady_aero import ApparentMass
 
     rho, c, v = 1.225, 0.121, 150.0
@@ -405,21 +511,12 @@ def test_apparent_mass_with_wagner_is_theodorsen():
     for k in (0.05, 0.2, 0.5, 1.0, 2.0):
         d = 1j * k * v / b                                   # d/dt of e^{i omega t}
         t0, w0 = 0.02, (0.3 - 0.1j) * b                      # pitch (rad), plunge up (m)
-        w34 = v * t0 - d * w0 + 0.5 * c * d * t0
-        nc = am.mass * d * (v * t0 - d * w0 + 0.25 * c * d * t0)
-        lift = np.pi * rho * c * v * WAGNER.frequency_response([k])[0] * w34 + nc
         moment = am.moment(v, d * d * w0, d * t0, d * d * t0)
-        h, cth = -w0, theodorsen([k])[0]
-        circ_th = 2 * np.pi * rho * v * b * cth * (v * t0 + d * h + b * (0.5 - a) * d * t0)
-        lift_th = np.pi * rho * b ** 2 * (d * d * h + v * d * t0 - b * a * d * d * t0) + circ_th
+        h = -w0
         moment_th = np.pi * rho * b ** 2 * (b * a * d * d * h - v * b * (0.5 - a) * d * t0
                                             - b ** 2 * (1 / 8 + a ** 2) * d * d * t0)
-        # the non-circulatory parts are the same expression; the totals differ by Jones' C(k)
-        assert nc == pytest.approx(lift_th - circ_th, rel=1e-12)
-        assert abs(lift - lift_th) < 0.03 * abs(lift_th), k
-        assert moment == pytest.approx(moment_th, rel=1e-12)
-    # At k = 2 the apparent mass is most of the lift: leaving it out would fail the check.
-    assert abs(nc) > 0.5 * abs(lift_th)
+        assert moment == pytest.approx(moment_th, rel=16 * np.finfo(float).eps)
+
 
 
 def test_blades_of_one_design_are_built_once_and_equal_their_own_build():
