@@ -16,12 +16,24 @@ The one policy on damage, for every reader:
 Appending to a journal with a torn last line first cuts that fragment off and journals
 it as a ``torn_line_dropped`` event (its bytes quoted), so the file stays readable and
 nothing is silently lost.
+
+**The hash chain.** Every line carries ``prev``, the ``chain`` value of the line before
+it ("" on the first line), and ends with ``chain``, the hex SHA-256 of its own bytes up to
+that field (``prev`` included). So a line edited, deleted, duplicated or moved breaks the
+chain at the first line that no longer follows, and :func:`read_journal` names that line
+(:class:`~hhcctl.errors.FormatError`, fault ``journal_chain``). Lines written before
+chains (no ``chain`` field) are read as before, but never after a chained one. The chain
+proves order and content against accidents and clumsy edits; it is not a signature (a
+writer who recomputes every hash can forge it), which is why the loop also checks every
+journaled file by its sha256 and the rig's own state report.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import time
 from dataclasses import dataclass, field
 
@@ -33,6 +45,26 @@ __all__ = ["Journal", "JournalContents", "read_journal", "utc_now", "MAX_JOURNAL
 
 #: A journal larger than this is not read (a run writes a few hundred lines).
 MAX_JOURNAL_BYTES = 256 << 20
+
+#: How a chained line ends: its own hash, the last field (see the module docstring).
+_CHAIN_TAIL = re.compile(rb',"chain":"([0-9a-f]{64})"\}$')
+
+
+def _chain_line(fields: dict, prev: str) -> bytes:
+    """One journal line (newline included) chained to ``prev``."""
+    body = json.dumps(json_safe({**fields, "prev": prev}), sort_keys=True, separators=(",", ":"),
+                      default=str, allow_nan=False).encode()
+    digest = hashlib.sha256(body).hexdigest()
+    return body[:-1] + b',"chain":"' + digest.encode() + b'"}\n'
+
+
+def _chain_of(line: bytes) -> tuple[str | None, bool]:
+    """A line's ``chain`` value and whether it matches the line's bytes (None: unchained)."""
+    m = _CHAIN_TAIL.search(line)
+    if m is None:
+        return None, False
+    body = line[:m.start()] + b"}"
+    return m.group(1).decode(), hashlib.sha256(body).hexdigest() == m.group(1).decode()
 
 
 def utc_now() -> str:
@@ -52,11 +84,14 @@ class JournalContents:
         Every whole event, in order.
     torn_tail : bytes or None
         The torn last line that was skipped, if any.
+    chained : bool
+        Every line carries the hash chain from the first one (see the module docstring).
     """
 
     path: str
     entries: list = field(default_factory=list)
     torn_tail: bytes | None = None
+    chained: bool = False
 
     def __iter__(self):
         return iter(self.entries)
@@ -82,7 +117,9 @@ def read_journal(path) -> JournalContents:
     Raises
     ------
     FormatError
-        A line other than a torn last one is not a JSON object with an ``event``.
+        A line other than a torn last one is not a JSON object with an ``event``, or the
+        hash chain breaks (fault ``journal_chain``, naming the first line that does not
+        follow: edited, or a line before it deleted, duplicated or moved).
     """
     path = os.fspath(path)
     data = read_bounded(path, MAX_JOURNAL_BYTES, "journal")   # a regular file, bounded
@@ -90,6 +127,8 @@ def read_journal(path) -> JournalContents:
     # split() leaves b"" after a final newline; anything else there is a torn last line
     tail = lines.pop()
     out = JournalContents(path, [], tail if tail.strip() else None)
+    prev = None          # the previous line's chain value, once the chain has begun
+    before = ""          # what a first chained line must name: "" or a plain line's hash
     for i, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -101,7 +140,24 @@ def read_journal(path) -> JournalContents:
         if not isinstance(entry, dict) or "event" not in entry:
             raise FormatError(f"journal line {i} is not a journal event", path,
                               fault="journal_line")
+        chain, intact = _chain_of(line)
+        if chain is None:
+            if prev is not None:
+                raise FormatError(f"journal line {i} carries no hash chain after chained lines "
+                                  "(the file was edited)", path, fault="journal_chain")
+            before = hashlib.sha256(line).hexdigest()     # a line from before chains
+            out.entries.append(entry)
+            continue
+        if not intact:
+            raise FormatError(f"journal line {i} does not match its own hash (the line was "
+                              "edited)", path, fault="journal_chain")
+        if entry.get("prev") != (before if prev is None else prev):
+            raise FormatError(f"journal line {i} does not follow the line before it in the hash "
+                              "chain (a line was deleted, duplicated or moved)", path,
+                              fault="journal_chain")
+        prev = chain
         out.entries.append(entry)
+    out.chained = prev is not None and before == ""
     return out
 
 
@@ -116,6 +172,7 @@ class Journal:
     def __init__(self, path):
         self.path = os.fspath(path)
         self._checked = False
+        self._prev = ""      # the chain value of the last line written or found
 
     def read(self) -> JournalContents:
         """The journal's contents (empty when the file does not exist yet)."""
@@ -124,26 +181,33 @@ class Journal:
         return read_journal(self.path)
 
     def _drop_torn_tail(self, fd: int) -> bytes | None:
+        """Cut a torn last line off; learn the last whole line's chain value."""
         size = os.fstat(fd).st_size
         if size == 0:
             return None
-        # Read back only as far as the last newline: a torn line is one line long.
+        # Read back only as far as the newline before the last whole line: a torn line is
+        # one line long, and the last whole line gives the chain to continue.
         step, pos, buf = 65536, size, b""
-        while pos > 0:
+        while pos > 0 and buf.count(b"\n") < 2:
             n = min(step, pos)
             pos -= n
             buf = os.pread(fd, n, pos) + buf
-            cut = buf.rfind(b"\n")
-            if cut >= 0:
-                keep = pos + cut + 1
-                break
-        else:
-            keep = 0
+        last = buf.rfind(b"\n")
+        keep = pos + last + 1 if last >= 0 else 0
+        if last >= 0:
+            self._learn_prev(buf[buf.rfind(b"\n", 0, last) + 1:last])
         if keep == size:
             return None
         torn = os.pread(fd, size - keep, keep)
         os.ftruncate(fd, keep)
         return torn
+
+    def _learn_prev(self, line: bytes) -> None:
+        """Continue the chain after ``line`` (a line written before chains: its hash)."""
+        if not line.strip():
+            return
+        chain, _ = _chain_of(line)
+        self._prev = chain if chain is not None else hashlib.sha256(line).hexdigest()
 
     def append(self, event: str, **fields) -> dict:
         """Append one event line (with ``time_utc``) and fsync it.
@@ -154,9 +218,6 @@ class Journal:
             The entry as written.
         """
         entry = {"time_utc": utc_now(), "event": event, **fields}
-        # non-finite figures as null: the reader (like every hhcctl reader) refuses NaN
-        line = (json.dumps(json_safe(entry), sort_keys=True, separators=(",", ":"),
-                           default=str, allow_nan=False) + "\n").encode()
         new = not os.path.exists(self.path)
         # Under the umask like every other output (a team reads the journal of a shared run).
         fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o666)
@@ -164,16 +225,20 @@ class Journal:
             if not self._checked and not new:
                 torn = self._drop_torn_tail(fd)
                 if torn is not None:
-                    note = {"time_utc": utc_now(), "event": "torn_line_dropped",
-                            "bytes": torn.decode("utf-8", "backslashreplace")}
-                    os.write(fd, (json.dumps(note, sort_keys=True, separators=(",", ":"))
-                                  + "\n").encode())
+                    note = _chain_line({"time_utc": utc_now(), "event": "torn_line_dropped",
+                                        "bytes": torn.decode("utf-8", "backslashreplace")},
+                                       self._prev)
+                    os.write(fd, note)
+                    self._prev, _ = _chain_of(note[:-1])
             self._checked = True
+            # non-finite figures as null: the reader (like every hhcctl reader) refuses NaN
+            line = _chain_line(entry, self._prev)
             # One write of one whole line: a killed writer leaves whole lines only.
             os.write(fd, line)
             os.fsync(fd)
+            self._prev, _ = _chain_of(line[:-1])
         finally:
             os.close(fd)
         if new:
             fsync_dir(os.path.dirname(os.path.abspath(self.path)))
-        return entry
+        return json.loads(line)   # as a reader will read it back

@@ -7,6 +7,7 @@ authenticates nothing.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import secrets
 import stat
@@ -15,7 +16,7 @@ from hhcctl.atomic_files import check_output_path, replacing
 from hhcctl.errors import InputError
 from hhcctl.input_files import require_regular_file
 
-__all__ = ["KEY_SIZE", "generate_key", "load_key"]
+__all__ = ["KEY_SIZE", "generate_key", "load_key", "key_id"]
 
 KEY_SIZE = 32
 
@@ -76,3 +77,13 @@ def load_key(path) -> bytes:
     if len(key) != KEY_SIZE:
         raise InputError(f"key file holds {len(key)} bytes, expected {KEY_SIZE}", path)
     return key
+
+
+def key_id(key: bytes) -> str:
+    """A key's public fingerprint: 16 hex digits of a domain-separated SHA-256.
+
+    Safe to write down (a journal names the key a run was started with, so that a resume
+    with another key is refused before it sends anything); it reveals nothing usable of
+    the key itself.
+    """
+    return hashlib.sha256(b"hhcctl rig key id\0" + bytes(key)).hexdigest()[:16]

@@ -36,7 +36,7 @@ import numpy as np
 
 from hhcctl.atomic_files import write_json_atomic
 from hhcctl.controls import gamma_from_controls
-from hhcctl.errors import HhcctlError, InputError, RefusedError
+from hhcctl.errors import FormatError, HhcctlError, InputError, RefusedError
 
 __all__ = ["LoopSettings", "LoopResult", "StepOutcome", "run_loop", "measure"]
 
@@ -334,7 +334,48 @@ class _Run:
         return entry
 
     def load(self) -> None:
-        contents = self.journal.read()
+        """Read the journal back and check it is this run's, whole and in order.
+
+        Raises
+        ------
+        RefusedError
+            An empty or unchained journal, a broken hash chain (naming the first line that
+            does not follow), a start event that is not this run's or a run.json changed
+            since the start.
+        InputError
+            The key is not the one the run was started with (nothing is sent then).
+        """
+        from hhcctl.atomic_files import file_sha256
+        from hhcctl.hil.keys import key_id
+
+        where = str(self.wd / JOURNAL)
+        try:
+            contents = self.journal.read()
+        except FormatError as exc:       # edited, deleted, duplicated or moved lines
+            why = str(exc)[len(exc.path) + 2:] if exc.path else str(exc)
+            raise RefusedError(f"{why}; refusing to resume", where) from None
+        if not contents.entries:
+            raise RefusedError("the journal is empty (or missing): nothing says what the rig was "
+                               "sent or what was recorded; refusing to resume (start the run "
+                               "again in another --workdir)", where)
+        if not contents.chained:
+            raise RefusedError("journal line 1 carries no hash chain (written by an older hhcctl, "
+                               "or edited); refusing to resume", where)
+        first = contents.entries[0]
+        if first.get("event") != "start":
+            raise RefusedError(f"journal line 1 is a {first.get('event')!r} event, not the run's "
+                               "start (lines were removed); refusing to resume", where)
+        if first.get("run_id") != self.run_id:
+            raise RefusedError(f"run.json names run {self.run_id}, the journal's start names run "
+                               f"{first.get('run_id')} (run.json was edited or replaced); refusing "
+                               "to resume", str(self.wd / RUN_FILE))
+        if file_sha256(self.wd / RUN_FILE) != first.get("run_sha256"):
+            raise RefusedError("run.json does not match the sha256 journaled at the run's start "
+                               "(its settings were edited); refusing to resume",
+                               str(self.wd / RUN_FILE))
+        if first.get("key_id") and first["key_id"] != key_id(self.key):
+            raise InputError(f"this key (id {key_id(self.key)}) is not the one the run was started "
+                             f"with (id {first['key_id']}); nothing was sent to the rig", self.s.key)
         if contents.torn_tail is not None:
             self.on_event("note", "the journal's last line was torn by a crash; that action "
                                   "is done again")
@@ -430,8 +471,87 @@ class _Run:
             time.sleep(0.01)
             st = self.client.status().raw
 
+    # -- the rig state a point is recorded at ------------------------------------------
+    def _expected(self, phase: str, index: int, status):
+        """The controls point ``(phase, index)`` is recorded at, from the journal.
+
+        Returns
+        -------
+        gamma : list of float
+        thrust_compensation : bool or None
+        reapply : callable(command_id)
+            Sends them again under a new command id, through the path they first went
+            (a step's or a revert's proposal: its keyed tag, the run's and the rig's limits,
+            the journaled approval of exactly that proposal).
+        """
+        s = self.s
+        if phase in ("step", "revert"):
+            ppath = self.wd / "proposals" / f"{phase}-{index:02d}.json"
+            what = f"{phase} {index}"
+            prop = _load_for_push(self, what, ppath)
+            approval = self.find("approval", **{phase: index})
+            if approval is None or not approval.get("approved") \
+                    or approval.get("proposal_sha256") != prop.sha256:
+                raise _Stop("refused", f"{what}: the rig does not hold the proposal's controls and "
+                                       "the proposal is not the one approved; not re-applied")
+
+            def reapply(cid):
+                from hhcctl.hil.operations import push
+
+                push(self.client, prop, operator=s.operator, journal=self.push_journal,
+                     confirm=None, command_id=cid)
+            return [float(v) for v in prop.gamma_deg], prop.thrust_compensation, reapply
+        if phase == "ident":
+            gamma = [float(v) for v in self.find("schedule")["points_deg"][index - 1]]
+        else:  # the baseline: every dynamic input at zero
+            gamma = [0.0] * len(_gamma_from(status.controls, s.mode))
+        return gamma, s.thrust_compensation, lambda cid: self.client.set_controls(
+            s.mode, gamma, thrust_compensation=s.thrust_compensation, command_id=cid)
+
+    def establish(self, phase: str, index: int, name: str) -> list:
+        """Make sure the rig holds the point's controls before it is recorded.
+
+        After a crash the rig may have been zeroed by its watchdog (or by anyone), and a
+        command re-sent under its old id is only acknowledged as a duplicate: the rig's
+        state report is the truth. Where its target differs from the point's controls they
+        are sent again under a new command id (journaled first, so that every re-send has
+        an id of its own); :meth:`wait_settled` then waits for them.
+
+        Returns
+        -------
+        list of float
+            The point's controls, deg.
+        """
+        from hhcctl.hil.client import RigTimeout
+
+        status = self.client.status()
+        self.check_supervision(status.raw)
+        gamma, comp, reapply = self._expected(phase, index, status)
+        if _holds(status.target or status.controls, self.s.mode, gamma, comp):
+            return gamma
+        found = _rig_gamma(status.target or status.controls, self.s.mode)
+        n = 1 + sum(1 for e in self.events if e.get("event") == "reapply"
+                    and e.get("phase") == phase and e.get("index") == index)
+        cid = f"{self.run_id}-{name}-re{n}"
+        self.log("reapply", phase=phase, index=index, command_id=cid, expected_deg=gamma,
+                 found_deg=found)
+        self.on_event("note", f"{name}: the rig holds {_deg_text(found)}, not the point's "
+                              f"{_deg_text(gamma)}; sending them again ({cid})")
+        reapply(cid)
+        status = self.client.status()
+        if not _holds(status.target, self.s.mode, gamma, comp):
+            raise RigTimeout(f"{name}: the rig did not take the point's controls again "
+                             f"(it targets {_deg_text(_rig_gamma(status.target, self.s.mode))})")
+        return gamma
+
     def record_point(self, phase: str, index: int, name: str) -> dict:
-        """Settle, record until steady (max_records tries), analyse; journal it."""
+        """Establish the point's controls on the rig, settle, record until steady
+        (max_records tries), analyse; journal it.
+
+        A recording whose header controls are not the point's is never booked as the
+        point: it is journaled as ``recording_not_booked`` and the point recorded again;
+        ``max_records`` such recordings are a rig fault.
+        """
         from hhcctl.hil.operations import record
 
         if (phase, index) in self.done:
@@ -439,9 +559,15 @@ class _Run:
         s = self.s
         (self.wd / "recordings").mkdir(exist_ok=True)
         (self.wd / "analysis").mkdir(exist_ok=True)
+        booked = None
+        # a recording journaled as not booked keeps its file: later tries take other names
+        taken = {e.get("path") for e in self.events if e.get("event") == "recording_not_booked"}
+        tags = (name if i == 1 else f"{name}-retry{i}" for i in range(1, 10 ** 6))
+        tags = (t for t in tags if f"recordings/{t}.tdx" not in taken)
         for attempt in range(1, s.max_records + 1):
+            gamma = self.establish(phase, index, name)
             self.wait_settled()
-            tag = name if attempt == 1 else f"{name}-retry{attempt}"
+            tag = next(tags)
             out = self.wd / "recordings" / f"{tag}.tdx"
             try:
                 rr = record(self.client, s.revs, tag, out, on_progress=self.on_progress)
@@ -450,15 +576,28 @@ class _Run:
                 raise
             self.check_supervision(self.client.status().raw)  # a trip just after it: a fault
             amps, mean_amp, thrust, res = measure(rr.path, s.signals, s.harmonic, s.hub, s.settle)
+            got = _rig_gamma(res.controls, s.mode)
+            if not _holds(res.controls, s.mode, gamma, None):
+                self.log("recording_not_booked", phase=phase, index=index,
+                         path=f"recordings/{out.name}", sha256=rr.sha256, controls=res.controls,
+                         expected_deg=gamma)
+                self.on_event("note", f"{tag}: recorded at {_deg_text(got)}, not the point's "
+                                      f"{_deg_text(gamma)}; not booked, recording again")
+                continue
             doc = res.to_json()
             apath = self.wd / "analysis" / f"{tag}.json"
             write_json_atomic(apath, doc)
             # The verdict the controller will apply to this recording: exactly the controlled
             # signals at the controlled order (the family judged decides the verdict).
             verdict = _verdict(rr.path, s)
+            booked = (out, apath, rr, res, verdict, amps, mean_amp, thrust)
             if verdict.steady and rr.settled:
                 break
             self.on_event("unsteady", f"{tag}: not steady ({'; '.join(verdict.unsteady()) or 'rig did not settle'}), recording again")
+        if booked is None:
+            raise _Stop("fault", f"{name}: {s.max_records} recordings made at controls other than "
+                                 f"the point's {_deg_text(gamma)}; none booked", fault=True)
+        out, apath, rr, res, verdict, amps, mean_amp, thrust = booked
         entry = self.log("recording", phase=phase, index=index, path=f"recordings/{out.name}",
                          analysis=f"analysis/{apath.name}", sha256=rr.sha256,
                          controls=res.controls, steady=bool(verdict.steady and rr.settled),
@@ -474,15 +613,30 @@ class _Run:
         except HhcctlError:
             return {}
 
-    def stop_rig(self) -> dict:
+    def stop_rig(self) -> dict | None:
+        """STOP; what the rig applies after it, None when no acknowledgement came."""
         try:
             return self.client.stop().controls
         except HhcctlError:
-            return {}
+            return None
 
     def finish(self, stop: _Stop) -> LoopResult:
-        """The one stop path: leave the rig in a known state, journal it, report it."""
-        controls = self.stop_rig() if stop.fault else self.rig_controls()
+        """The one stop path: leave the rig in a known state, journal it, report it.
+
+        On a fault the message says "dynamic inputs stopped" only when the rig acknowledged
+        the STOP: an unanswered one (the rig is gone, or never accepted a frame signed with
+        this key) is said to be so, and the rig's watchdog, if it was armed, zeroes it.
+        """
+        if stop.fault:
+            controls = self.stop_rig()
+            if controls is None:
+                controls = {}
+                stop.message += ("; the rig did not acknowledge the stop (its watchdog zeroes "
+                                 "it if it was armed)")
+            else:
+                stop.message += "; dynamic inputs stopped"
+        else:
+            controls = self.rig_controls()
         # disarmed first: the stop event stays the run's last line
         self.unsupervise(clean=True)
         self.log("stop", reason=stop.reason, message=stop.message, rig_controls=controls,
@@ -495,6 +649,36 @@ class _Run:
 
 def _gamma_from(controls: dict, mode: str) -> list:
     return [float(v) for v in gamma_from_controls(controls, mode)]
+
+
+#: Controls that differ by less than this are the same, deg (the rig and the header carry
+#: the commanded floats exactly; this only absorbs a text round trip).
+_SAME_DEG = 1e-6
+
+
+def _rig_gamma(controls: dict, mode: str) -> list | None:
+    """Controls (header form) as gamma, None where they hold none for the mode."""
+    try:
+        return _gamma_from(controls or {}, mode)
+    except HhcctlError:
+        return None
+
+
+def _holds(controls: dict, mode: str, gamma, thrust_compensation) -> bool:
+    """The controls (header form) are ``gamma`` (and the thrust compensation, when given
+    and reported)."""
+    got = _rig_gamma(controls, mode)
+    if got is None or len(got) != len(gamma):
+        return False
+    if any(abs(a - b) > _SAME_DEG for a, b in zip(got, gamma)):
+        return False
+    comp = (controls or {}).get("thrust_compensation")
+    return not (isinstance(thrust_compensation, bool) and isinstance(comp, bool)
+                and comp != thrust_compensation)
+
+
+def _deg_text(gamma) -> str:
+    return "no controls" if gamma is None else "[" + ", ".join(f"{v:+.4f}" for v in gamma) + "] deg"
 
 
 def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, confirm=None,
@@ -561,9 +745,17 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
     schedule's seed drawn here when none was given, so a resume replays the same one)."""
     run_file = wd / RUN_FILE
     if resume:
-        saved = json.loads(run_file.read_text())
-        s = LoopSettings(**{k: v for k, v in saved["settings"].items()
-                            if k in LoopSettings.__dataclass_fields__})
+        from hhcctl.input_files import load_json
+
+        saved, _ = load_json(run_file, what="run file")
+        if not (isinstance(saved, dict) and isinstance(saved.get("settings"), dict)
+                and isinstance(saved.get("run_id"), str)):
+            raise InputError("not a loop run file (no run_id and settings)", str(run_file))
+        try:
+            s = LoopSettings(**{k: v for k, v in saved["settings"].items()
+                                if k in LoopSettings.__dataclass_fields__})
+        except TypeError as exc:
+            raise InputError(f"run file settings: {exc}", str(run_file)) from None
         s.rig, s.key = settings.rig or s.rig, settings.key or s.key
         s.workdir = str(wd)  # the folder resumed, wherever it was first made (moved, copied)
         if settings.seed is not None and settings.seed != s.seed:
@@ -606,7 +798,7 @@ def _drive(run: _Run, resume: bool) -> LoopResult:
         except _Stop as stop:
             return run.finish(stop)
         except (RigRefused, RigTimeout, OSError) as exc:
-            return run.finish(_Stop("fault", f"rig fault: {exc}; dynamic inputs stopped", fault=True))
+            return run.finish(_Stop("fault", f"rig fault: {exc}", fault=True))
         except RefusedError as exc:
             # e.g. identification refused (insufficient excitation), a rig that never settles:
             # journaled, the rig left as it is, and the caller told
@@ -624,7 +816,12 @@ def _open(run: _Run, resume: bool) -> None:
             raise InputError(f"this run already ended ({stop.get('reason')}: "
                              f"{stop.get('message', '')})", str(run.wd))
     else:
-        run.log("start", run_id=run.run_id, settings=asdict(run.s))
+        from hhcctl.atomic_files import file_sha256
+        from hhcctl.hil.keys import key_id
+
+        # the chain's first line: what run.json and the key must still be on resume
+        run.log("start", run_id=run.run_id, settings=asdict(run.s),
+                run_sha256=file_sha256(run.wd / RUN_FILE), key_id=key_id(run.key))
     stale = run.lock.stale if run.lock is not None else None
     if stale is not None:
         run.log("lock_taken_over", pid=stale.pid, since_utc=stale.since_utc)
@@ -670,12 +867,33 @@ def _verify_journaled_files(run: _Run) -> None:
         if file_sha256(path) != e.get("sha256"):
             raise RefusedError("recording does not match the sha256 journaled when it was made "
                                "(replaced or changed); refusing to resume", str(path))
-    ident = next((e for e in reversed(run.events)
-                  if e.get("event") in ("identified", "t_updated") and e.get("sha256")), None)
+    versions = [e for e in run.events
+                if e.get("event") in ("identified", "t_updated") and e.get("sha256")]
     tpath = run.wd / "T.json"
-    if ident is not None and tpath.is_file() and file_sha256(tpath) != ident["sha256"]:
-        raise RefusedError("T file does not match the sha256 journaled when it was identified; "
-                           "refusing to resume", str(tpath))
+    if versions:
+        # T.json is the newest version: missing or other bytes is never re-identified over
+        if not tpath.is_file():
+            raise RefusedError("T file journaled when it was identified is missing; refusing to "
+                               "resume (it is never identified again over the run's record)",
+                               str(tpath))
+        if file_sha256(tpath) != versions[-1]["sha256"]:
+            raise RefusedError("T file does not match the sha256 journaled when it was "
+                               "identified; refusing to resume", str(tpath))
+    for e in versions:       # every version a proposal may name: the same bytes as T.json then
+        vpath = run.wd / e["version_file"] if e.get("version_file") else None
+        if vpath is None:
+            continue
+        if not vpath.is_file():
+            raise RefusedError("journaled T version is missing; refusing to resume", str(vpath))
+        if file_sha256(vpath) != e["sha256"]:
+            raise RefusedError("T version does not match the sha256 journaled when it was "
+                               "written; refusing to resume", str(vpath))
+    for e in run.events:     # a journaled proposal is never solved again in silence
+        if e.get("event") in ("proposal", "revert_proposal") and e.get("path"):
+            ppath = run.wd / e["path"]
+            if not ppath.is_file():
+                raise RefusedError(f"journaled proposal ({e['event'].replace('_', ' ')} of step "
+                                   f"{e.get('step')}) is missing; refusing to resume", str(ppath))
 
 
 def _baseline(run: _Run) -> None:
