@@ -729,6 +729,9 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     lock = RunLock(wd).acquire()
     try:
         s, run_id = _settings_of_run(settings, wd, resume)
+        if resume and not s.auto_approve and confirm is None:
+            raise InputError("this run asks an operator to confirm each push (it was not "
+                             "started with auto_approve): give confirm", str(wd))
         run = _Run(s, run_id, on_event, confirm)
         run.lock = lock
         run.on_progress = on_progress

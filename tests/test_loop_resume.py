@@ -1,0 +1,254 @@
+"""Resume after a crash proves what happened: the rig state re-established before a point
+is recorded, and a journal or run file that was tampered with refused, naming the line.
+
+The crash cases run ``hhcctl loop`` as a real process against a real emulator on
+127.0.0.1, SIGKILL it, let the rig's watchdog zero the rig, and resume (issue 26).
+"""
+
+import json
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from hhcctl.atomic_files import file_sha256
+from hhcctl.cli import cli
+from hhcctl.errors import HhcctlError
+from hhcctl.formats.opening import open_recording
+from hhcctl.hil.client import RigClient
+from hhcctl.hil.keys import generate_key, load_key
+from hhcctl.hil.rig import RigLimits
+from hhcctl.hil.server import start_in_thread
+from hhcctl.journal import read_journal
+from hhcctl.loop.semi_closed import LoopSettings, run_loop
+from hhcctl.pipelines.proposal import Proposal
+
+WATCHDOG_S = 1.0
+
+#: ``hhcctl loop`` as the CLI runs it, except that the recording of one test point never
+#: returns: the process is then killed "right after" what came before it was journaled.
+_CHILD = r'''
+import sys, time
+import hhcctl.hil.operations as ops
+hang_at = sys.argv[1]
+real = ops.record
+def record(client, revs, test_point, out, **kw):
+    if test_point == hang_at:
+        time.sleep(3600)
+    return real(client, revs, test_point, out, **kw)
+ops.record = record
+from hhcctl.cli import main
+sys.argv = ["hhcctl"] + sys.argv[2:]
+main()
+'''
+
+
+@pytest.fixture
+def rig(tmp_path):
+    key = tmp_path / "rig.key"
+    generate_key(key)
+    with start_in_thread("paper-hover-tracking", key, speed=1000, export_dir=tmp_path / "export",
+                         seed=5, limits=RigLimits(watchdog_s=WATCHDOG_S)) as handle:
+        yield handle, key
+
+
+def _journal(wd):
+    return read_journal(Path(wd) / "journal.jsonl").entries
+
+
+def _wait(pred, timeout_s, what):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _kill_when(rig, key, wd, hang_at, journaled, extra=()):
+    """Run the probe's loop command, SIGKILL it once ``journaled(entries)`` holds, and wait
+    until the rig's watchdog has zeroed the rig."""
+    cmd = [sys.executable, "-c", _CHILD, hang_at, "loop", "--rig", rig.rig_address, "--key",
+           str(key), "--mode", "tracking", "--limit", "0.3", "--workdir", str(wd),
+           "--ident-points", "10", "--steps", "3", "--revs", "16", "--auto-approve",
+           "--seed", "5", *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        def ready():
+            if proc.poll() is not None:
+                raise AssertionError(proc.stderr.read().decode())
+            try:
+                return journaled(_journal(wd))
+            except (OSError, ValueError, HhcctlError):   # not there yet
+                return None
+        _wait(ready, 240, "the loop to reach the crash point")
+        time.sleep(0.2)                      # the hung recording has started
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    with RigClient(rig.rig_address, load_key(key)) as c:
+        st = _wait(lambda: (lambda s: s if s["watchdog"]["trips"] >= 1 and not s["ramping"]
+                            else None)(c.status().raw), WATCHDOG_S + 10, "the watchdog's zeroing")
+    assert st["controls"]["offsets_deg"] == pytest.approx([0.0] * 4, abs=1e-9)
+
+
+def _resume(rig, key, wd):
+    return run_loop(LoopSettings(rig=rig.rig_address, key=str(key), mode="tracking", limit=0.3,
+                                 workdir=str(wd)), resume=True, confirm=lambda p, st: True)
+
+
+def test_killed_after_a_push_the_resume_records_the_step_at_its_proposal(rig, tmp_path):
+    """The probe: SIGKILL right after step 1's ``pushed``, the watchdog zeroes the rig, then
+    ``loop --resume``: the step is recorded at its proposal's controls, not at zero."""
+    handle, key = rig
+    wd = tmp_path / "w"
+    _kill_when(handle, key, wd, "step-01",
+               lambda ev: any(e["event"] == "pushed" and e.get("step") == 1 for e in ev))
+    res = _resume(handle, key, wd)
+    assert res.stop_reason in ("steps", "target"), res.message
+    ev = _journal(wd)
+    again = [e for e in ev if e["event"] == "reapply"]
+    assert [(e["phase"], e["index"]) for e in again] == [("step", 1)]
+    assert again[0]["found_deg"] == pytest.approx([0.0] * 4, abs=1e-9)
+    assert again[0]["command_id"].endswith("step-01-re1")
+    # every step's recording carries its proposal's controls, header and journal alike
+    for e in (e for e in ev if e["event"] == "recording" and e["phase"] == "step"):
+        k = int(e["index"])
+        prop = Proposal.load(wd / "proposals" / f"step-{k:02d}.json", check_files=False)
+        header = open_recording(wd / e["path"]).controls["offsets_deg"]
+        assert header == pytest.approx(prop.gamma_deg, abs=1e-9), k
+        assert e["controls"]["offsets_deg"] == pytest.approx(prop.gamma_deg, abs=1e-9), k
+
+
+def test_killed_mid_identification_the_point_is_recorded_at_its_schedule(rig, tmp_path):
+    handle, key = rig
+    wd = tmp_path / "w"
+    _kill_when(handle, key, wd, "ident-03",
+               lambda ev: sum(e["event"] == "recording" for e in ev) == 3,
+               extra=("--steps", "0"))
+    res = _resume(handle, key, wd)
+    assert res.stop_reason == "steps", res.message
+    ev = _journal(wd)
+    sched = next(e for e in ev if e["event"] == "schedule")["points_deg"]
+    assert [(e["phase"], e["index"]) for e in ev if e["event"] == "reapply"] == [("ident", 3)]
+    for e in (e for e in ev if e["event"] == "recording" and e["phase"] == "ident"):
+        header = open_recording(wd / e["path"]).controls["offsets_deg"]
+        assert header == pytest.approx(sched[int(e["index"]) - 1], abs=1e-9)
+
+
+@pytest.fixture
+def crashed(rig, tmp_path):
+    """A run that died while the operator was asked about step 1 (nothing of it pushed)."""
+    handle, key = rig
+    wd = tmp_path / "run"
+
+    def die(proposal, status):
+        raise KeyboardInterrupt("operator's terminal died")
+
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(LoopSettings(rig=handle.rig_address, key=str(key), mode="tracking", limit=0.3,
+                              workdir=str(wd), ident_points=6, steps=1, revs=16, seed=3,
+                              floor_z=None), confirm=die)
+    return handle, key, wd
+
+
+def _lines(wd):
+    return (wd / "journal.jsonl").read_bytes().splitlines(keepends=True)
+
+
+def _tampered(src, dst, how):
+    shutil.copytree(src, dst)
+    how(dst)
+    return dst
+
+
+def _resume_cli(key, wd):
+    r = CliRunner().invoke(cli, ["loop", "--resume", str(wd), "--key", str(key)])
+    return r.exit_code, r.output.strip()
+
+
+def test_a_tampered_journal_or_run_file_is_refused_naming_the_line(crashed, tmp_path):
+    handle, key, wd = crashed
+    n = len(_lines(wd))
+    assert n > 12
+
+    def rewrite(f):
+        return lambda d: (d / "journal.jsonl").write_bytes(b"".join(f(_lines(d))))
+
+    def edit_line(i):
+        def f(lines):
+            out = list(lines)     # still valid JSON, its chain fields kept
+            out[i] = re.sub(rb'"time_utc":"[^"]*"', b'"time_utc":"2020-01-01T00:00:00.000Z"',
+                            lines[i])
+            assert out[i] != lines[i]
+            return out
+        return f
+
+    def edit_run(field, value):
+        def how(d):
+            doc = json.loads((d / "run.json").read_text())
+            doc[field] = value
+            if field == "mode":
+                doc["settings"]["mode"] = value
+            (d / "run.json").write_text(json.dumps(doc))
+        return how
+
+    cases = {
+        "deleted": (rewrite(lambda ls: ls[:5] + ls[6:]), "journal line 6 does not follow"),
+        "duplicated": (rewrite(lambda ls: ls[:6] + [ls[5]] + ls[6:]),
+                       "journal line 7 does not follow"),
+        "reordered": (rewrite(lambda ls: ls[:5] + [ls[6], ls[5]] + ls[7:]),
+                      "journal line 6 does not follow"),
+        "edited": (rewrite(edit_line(7)), "journal line 8 does not match its own hash"),
+        "edited_last": (rewrite(edit_line(n - 1)),
+                        f"journal line {n} does not match its own hash"),
+        "first_removed": (rewrite(lambda ls: ls[1:]), "journal line 1 does not follow"),
+        "emptied": (lambda d: (d / "journal.jsonl").write_bytes(b""), "journal is empty"),
+        "journal_deleted": (lambda d: (d / "journal.jsonl").unlink(), "journal is empty"),
+        "run_id": (edit_run("run_id", "deadbeef"), "run.json names run deadbeef"),
+        "mode": (edit_run("mode", "hhc"), "run.json does not match the sha256"),
+        "t_deleted": (lambda d: (d / "T.json").unlink(), "T.json: T file journaled"),
+        "t_version_deleted": (lambda d: (d / "tmatrix" / "T-00.json").unlink(),
+                              "T-00.json: journaled T version is missing"),
+        "proposal_deleted": (lambda d: (d / "proposals" / "step-01.json").unlink(),
+                             "step-01.json: journaled proposal"),
+    }
+    for name, (how, words) in cases.items():
+        d = _tampered(wd, tmp_path / name, how)
+        before = {p: file_sha256(p) for p in d.rglob("*") if p.is_file() and p.name != "loop.lock"}
+        code, out = _resume_cli(key, d)
+        assert code == 1, (name, out)
+        assert len(out.splitlines()) == 1 and words in out, (name, out)
+        # nothing was redone over the run's record: no file changed, none added
+        after = {p: file_sha256(p) for p in d.rglob("*") if p.is_file() and p.name != "loop.lock"}
+        assert after == before, name
+    # the untouched run still resumes
+    res = _resume(handle, key, wd)
+    assert res.stop_reason == "steps" and len(res.steps) == 1, res.message
+
+
+def test_resume_with_another_key_sends_nothing_and_claims_no_stop(crashed, tmp_path):
+    handle, key, wd = crashed
+    other = tmp_path / "other.key"
+    generate_key(other)
+    lines = _lines(wd)
+    with RigClient(handle.rig_address, load_key(key)) as c:
+        seen = c.status().raw["counters"]
+    code, out = _resume_cli(other, wd)
+    assert code == 2 and len(out.splitlines()) == 1, out
+    assert "not the one the run was started with" in out and "nothing was sent" in out
+    assert _lines(wd) == lines                       # no "dynamic inputs stopped" journaled
+    with RigClient(handle.rig_address, load_key(key)) as c:
+        now = c.status().raw["counters"]
+    # the rig saw no frame other than our own two status requests
+    assert sum(now["accepted"].values()) - sum(seen["accepted"].values()) == 1
