@@ -355,3 +355,109 @@ def test_an_empty_cell_names_its_row_and_column(tmp_path):
     src.write_bytes(b"\r\n".join(lines))
     refused(run("import", src, "--tacho", "tacho", "--time-column", "Zeit", "-o", out), out,
             "row 1000, column 3 (ai1): 'n/a' is not a number")
+
+
+# -- issue 26: inputs that escaped the one-line rule -------------------------------------
+def cli_process(*args):
+    """hhcctl in a fresh process: its real stderr, where a library's own logging or
+    warnings would land."""
+    import subprocess
+    import sys
+    code = "import sys; from hhcctl.cli import main; sys.argv = ['hhcctl'] + sys.argv[1:]; main()"
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True,
+                          text=True, timeout=120)
+
+
+def one_line(p, out, *words):
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    lines = p.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hhcctl: error: "), p.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert not out.exists()
+    return lines[0]
+
+
+def tdms_with(path, **props):
+    import nptdms
+    fs = 20000
+    t, chans = rig(fs, 0.5)
+    base = {"wf_increment": 1.0 / fs, "wf_start_offset": 0.0}
+    with nptdms.TdmsWriter(path) as w:
+        w.write_segment([nptdms.ChannelObject("daq", name, v, properties={**base, **props,
+                                                                           "unit_string": u})
+                         for name, (v, u) in chans.items()])
+    return path
+
+
+@pytest.mark.parametrize("props, words", [
+    ({"wf_increment": 0.0}, ("wf_increment 0 s is not a sample interval",)),
+    ({"wf_increment": "fast"}, ("wf_increment is 'fast', not a number",)),
+    ({"wf_increment": 1e-300}, ("wf_increment 1e-300 s",)),
+    ({"wf_increment": 1e300}, ("wf_increment 1e+300 s",)),
+    ({"wf_start_offset": float("inf")}, ("wf_start_offset is inf, not finite",)),
+    ({"wf_start_offset": 1e300}, ("wf_start_offset 1e+300 s",)),
+])
+def test_absurd_tdms_waveform_properties_are_one_line(tmp_path, props, words):
+    src = tdms_with(tmp_path / "odd.tdms", **props)
+    out = tmp_path / "o.tdx"
+    one_line(cli_process("import", src, "--tacho", "tacho", "-o", out), out, "odd.tdms",
+             "daq/", *words)
+    one_line(cli_process("inspect", src), out, "odd.tdms", *words)
+
+
+def test_truncated_and_damaged_tdms_print_no_nptdms_logging(tmp_path):
+    src = tdms_with(tmp_path / "g.tdms")
+    data = src.read_bytes()
+    out = tmp_path / "o.tdx"
+    rng = np.random.default_rng(7)
+    for i, cut in enumerate((len(data) - 7, len(data) // 2, len(data) // 3 + 5, 100)):
+        bad = tmp_path / f"cut{i}.tdms"
+        bad.write_bytes(data[:cut])
+        one_line(cli_process("import", bad, "--tacho", "tacho", "-o", out), out, bad.name)
+    for i in range(4):
+        flipped = bytearray(data)
+        at = rng.integers(0, 600, 12)
+        flipped[at[0]:at[0] + 1] = b"\xff"
+        for a in at[1:]:
+            flipped[a] ^= 0xFF
+        bad = tmp_path / f"flip{i}.tdms"
+        bad.write_bytes(bytes(flipped))
+        p = cli_process("import", bad, "--tacho", "tacho", "-o", out)
+        assert p.returncode in (0, 2) and len(p.stderr.splitlines()) <= 1, p.stderr
+        assert "[nptdms" not in p.stderr and "Traceback" not in p.stderr
+
+
+def map_file(tmp_path, text):
+    mp = tmp_path / "rig.toml"
+    mp.write_text(text)
+    return mp
+
+
+def test_map_balance_and_full_scale_are_checked_before_writing(tmp_path):
+    t, chans = rig(20000, 1.0)
+    src = write_mf4(tmp_path / "m.mf4", [(t, chans)])
+    out = tmp_path / "o.tdx"
+    chan = '[[channels]]\nname = "Z1"\nsource = "ai0"\n'
+    mp = map_file(tmp_path, chan + '[balance]\nloads = ["Fx", "Fy", "Fz"]\n'
+                  'transducers = ["Z1"]\ncalibration = [[1.0, 0.5, 0.2]]\n')
+    refused(run("import", src, "--tacho", "tacho", "--map", mp, "-o", out), out, "rig.toml",
+            "calibration is 1 x 3", "expected 3 x 1")
+    mp = map_file(tmp_path, chan + '[balance]\nloads = ["Fz"]\ntranducers = ["Z1"]\n'
+                  'calibration = [[1.0]]\n')
+    refused(run("import", src, "--tacho", "tacho", "--map", mp, "-o", out), out, "rig.toml",
+            "transducers is not a list of names")
+    mp = map_file(tmp_path, chan + '[balance]\nloads = ["Fz"]\ntransducers = ["Z9"]\n'
+                  'calibration = [[1.0]]\n')
+    refused(run("import", src, "--tacho", "tacho", "--map", mp, "-o", out), out, "rig.toml",
+            "Z9 are not among the map's channels")
+    mp = map_file(tmp_path, chan + '[balance]\nloads = ["Fz"]\ntransducers = ["Z1"]\n'
+                  'calibration = [[1.0]]\n')
+    refused(run("import", src, "--tacho", "tacho", "--map", mp, "--channels", "Z2=ai1",
+                "-o", out), out, "rig.toml", "Z1 are not among the channels imported")
+    assert run("import", src, "--tacho", "tacho", "--map", mp, "-o", out).exit_code == 0
+    assert run("inspect", out).exit_code == 0  # what import writes, inspect reads
+    out.unlink()
+    mp = map_file(tmp_path, chan + "full_scale = [10, -10]\n")
+    refused(run("import", src, "--tacho", "tacho", "--map", mp, "-o", out), out, "rig.toml",
+            "channel Z1: full_scale [10.0, -10.0] is not [low, high] with low < high")

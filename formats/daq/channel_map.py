@@ -21,6 +21,8 @@ _CHANNEL_KEYS = {"name", "source", "unit", "scale", "offset", "kind", "full_scal
 _TOP_KEYS = {"rotor", "tacho", "channels", "balance", "controls", "test_point", "start_utc",
              "notes"}
 _ROTOR_KEYS = {"blades", "radius_m", "nominal_hz", "speed_tolerance"}
+#: The balance's loads when ``[balance]`` does not list them (as the recording reads them).
+DEFAULT_LOADS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
 _TACHO_KEYS = {"channel", "level", "edge", "pulses_per_rev", "pulse_azimuth_deg"}
 
 
@@ -89,9 +91,10 @@ def _channel(i: int, d, path: str) -> ChannelSpec:
     if fs is not None:
         if not isinstance(fs, list) or len(fs) != 2:
             raise InputError(f"{where}: full_scale must be [low, high]", path)
-        fs = tuple(sorted(_number(x, f"{where}: full_scale", path) for x in fs))
-        if fs[0] == fs[1]:
-            raise InputError(f"{where}: full_scale is empty", path)
+        fs = tuple(_number(x, f"{where}: full_scale", path) for x in fs)
+        if not fs[0] < fs[1]:
+            raise InputError(f"{where}: full_scale {list(fs)} is not [low, high] with "
+                             "low < high", path)
     kind = d.get("kind", "other")
     if kind not in ("balance", "pitch", "other"):
         raise InputError(f"{where}: kind {kind!r} is not balance, pitch or other", path)
@@ -103,6 +106,40 @@ def _channel(i: int, d, path: str) -> ChannelSpec:
                        offset=_number(d.get("offset", 0.0), f"{where}: offset", path),
                        kind=kind, full_scale=fs,
                        meta={k: v for k, v in d.items() if k not in _CHANNEL_KEYS})
+
+
+def _check_balance(bal: dict, channels, path: str) -> None:
+    """The ``[balance]`` table as the recording will need it: names, a finite matrix of
+    ``len(loads)`` rows by ``len(transducers)`` columns, transducers among the channels.
+    Checked before any work, so an import never writes a file ``inspect`` then refuses."""
+    from hhcctl.input_files import is_finite_number
+
+    bal.setdefault("loads", list(DEFAULT_LOADS))  # what the recording assumes without it
+    for key in ("loads", "transducers"):
+        names = bal.get(key)
+        if not isinstance(names, list) or not names or not all(
+                isinstance(n, str) and n for n in names):
+            raise InputError(f"[balance] {key} is not a list of names: {names!r}", path)
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InputError(f"[balance] {key}: {', '.join(dup)} given twice", path)
+    loads, trans = bal["loads"], bal["transducers"]
+    cal = bal.get("calibration")
+    if not isinstance(cal, list) or not all(isinstance(r, list) for r in cal) or not all(
+            is_finite_number(v) for r in cal for v in r):
+        raise InputError("[balance] calibration is not a matrix of finite numbers", path)
+    shape = (len(cal), *{len(r) for r in cal})
+    if shape != (len(loads), len(trans)):
+        raise InputError(f"[balance] calibration is {' x '.join(map(str, shape))} (rows x "
+                         f"columns), expected {len(loads)} x {len(trans)}: one row per load "
+                         f"({', '.join(loads)}), one column per transducer ({', '.join(trans)})",
+                         path)
+    if channels is not None:
+        names = {c.name for c in channels}
+        missing = [t for t in trans if t not in names]
+        if missing:
+            raise InputError(f"[balance] transducer(s) {', '.join(missing)} are not among "
+                             f"the map's channels ({', '.join(sorted(names))})", path)
 
 
 def read_map(path) -> ImportMap:
@@ -156,6 +193,8 @@ def read_map(path) -> ImportMap:
             if not isinstance(doc[key], dict):
                 raise InputError(f"[{key}] is not a table", p)
             setattr(m, key, doc[key])
+    if m.balance is not None:
+        _check_balance(m.balance, m.channels, p)
     for key in ("test_point", "start_utc", "notes"):
         if key in doc:
             setattr(m, key, str(doc[key]))

@@ -283,6 +283,11 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
         tacho_name = tch.name  # the name when an index was given
         specs = _specs(src, s, imap, tacho_name)
         chans = [src.channel(sp.source) for sp in specs]
+        if imap.balance is not None:
+            lost = [t for t in imap.balance["transducers"] if t not in {sp.name for sp in specs}]
+            if lost:
+                raise InputError(f"map {imap.path}: [balance] transducer(s) {', '.join(lost)} "
+                                 "are not among the channels imported", path)
         for tb in {tch.timebase, *(c.timebase for c in chans)}:
             src.scan_times(tb)
         az = _azimuth(src, tch, chans, opts, imap)
