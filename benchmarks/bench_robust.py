@@ -8,7 +8,12 @@ controls is turned and scaled (``rig serve --response-phase-deg/--response-gain`
 
 * **this loop**: T updated after every step, the divergence guard, up to ``--steps``;
 * **baseline, same run**: T frozen, no guard, full steps (the loop before issue 13:
-  ``--no-update-t --no-guard --first-step-gain 1``), three steps.
+  ``--no-update-t --no-guard --first-step-gain 1``), three steps;
+* **by hand** (issue 20): the operator's own loop through the commands' library calls:
+  ``identify --prior T --base baseline.tdx`` (anchor), then per step ``solve`` (the step
+  policy), the plant at the proposal (``simulate`` with the same model error: apply and
+  record) and ``identify --prior`` with the step's recording. ``--forty`` adds 40 such
+  steps at 60 deg / x0.6 (the worst recording and the rank after every update).
 
 Per cell it prints the reduction of the mean 1/rev Z amplitude after each step (reverts
 marked R), the best within the steps, the worst recording against the baseline
@@ -23,7 +28,7 @@ and the noise-floor stop.
 Usage::
 
     python benchmarks/bench_robust.py [--phases 0,30,60,90,105,120] [--gains 0.4,0.7,1,1.5]
-        [--steps 6] [--no-baseline] [--json]
+        [--steps 6] [--limit 0.3] [--no-baseline] [--no-loop] [--no-by-hand] [--forty] [--json]
 """
 
 from __future__ import annotations
@@ -85,6 +90,60 @@ def _run_cell(cfg, key, T, wd, error, **loop_kw):
             "steps_to_90": next((i for ph, i, r in seq if r >= 90.0), None)}
 
 
+def _by_hand_cell(cfg, T, wd: Path, error, steps: int, seed: int = 100) -> dict:
+    """The operator's own loop on the perturbed plant: anchor, then solve -> apply ->
+    record -> identify --prior -> solve, through the library calls the commands make.
+
+    ``hhcctl identify --prior T --base baseline.tdx`` anchors yesterday's T on today's
+    rotor; each step is ``hhcctl solve`` (the step policy decides its gain, a revert or a
+    stop), the plant at the proposal's controls (``simulate`` with the model error: apply
+    and record), and ``hhcctl identify --prior T_k step.tdx -o T_k+1``.
+    """
+    from hhcctl.errors import RefusedError
+    from hhcctl.hil.simulate import simulate
+    from hhcctl.pipelines.identification import update_tmatrix
+    from hhcctl.pipelines.proposal import propose_next
+
+    t0 = time.monotonic()
+    wd.mkdir(parents=True, exist_ok=True)
+    kw = dict(response_phase_deg=error.phase_deg, response_gain=error.gain, revs=cfg["revs"],
+              thrust_compensation=cfg["thrust_compensation"])
+    base = simulate(cfg["scenario"], seed=seed, path=wd / "base.tdx", **kw).path
+    a0 = _mean_amp(base, cfg)
+    update_tmatrix(str(T), [], base=str(base)).write(wd / "T-00.json")
+    cur, seq, ranks, rules, stop = base, [], [], [], "steps"
+    for k in range(1, steps + 1):
+        try:
+            p = propose_next(str(wd / f"T-{k - 1:02d}.json"), cur, cfg["limit"],
+                             thrust=cfg["thrust"], thrust_compensation=cfg["thrust_compensation"])
+        except RefusedError as exc:
+            stop = f"refused: {exc.reason}"
+            break
+        rules.append(p.extra["policy"]["rule"])
+        rec = simulate(cfg["scenario"], offsets=p.gamma_deg, seed=seed + k,
+                       path=wd / f"step-{k:02d}.tdx", **kw).path
+        tm = update_tmatrix(str(wd / f"T-{k - 1:02d}.json"), [str(rec)])
+        tm.write(wd / f"T-{k:02d}.json")
+        ranks.append(tm.observability().rank)
+        seq.append(("revert" if rules[-1] == "revert" else "step", k,
+                    100.0 * (1.0 - _mean_amp(rec, cfg) / a0)))
+        cur = rec
+    worst = max([1.0] + [1.0 - r / 100.0 for _, _, r in seq])
+    return {"sequence": seq, "worst_ratio": worst, "stop": stop, "rules": rules,
+            "ranks": ranks, "min_rank": min(ranks, default=None),
+            "best_pct": max((r for _, _, r in seq), default=0.0),
+            "steps_to_90": next((i for _, i, r in seq if r >= 90.0), None),
+            "wall_s": time.monotonic() - t0}
+
+
+def _mean_amp(path, cfg) -> float:
+    from hhcctl.pipelines.analysis import analyze
+
+    res = analyze(path, harmonics=(cfg["harmonic"],), signals=list(cfg["signals"]))
+    F = res.vector([f"{s}.{cfg['harmonic']}{c}" for s in cfg["signals"] for c in "cs"])
+    return float(np.mean(np.hypot(F[0::2], F[1::2])))
+
+
 def _exact_best(cfg, error) -> float:
     """What the perturbed plant's own T allows within the limits (noise-free, one step)."""
     from hhcctl.hil.plant import RotorPlant, jacobian
@@ -115,11 +174,20 @@ def main() -> None:
     ap.add_argument("--gains", default="0.4,0.7,1,1.5")
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--no-loop", action="store_true", help="the by-hand column only")
+    ap.add_argument("--no-by-hand", action="store_true")
+    ap.add_argument("--limit", type=float, default=None,
+                    help="control limit, deg (default the demo's 0.3; at 0.3 the 60 deg / "
+                         "x0.6 and 100 deg / x0.5 cells are limit-bound below 90 %%)")
+    ap.add_argument("--forty", action="store_true",
+                    help="also 40 steps by hand at 60 deg / x0.6 (rank and worst recording)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     phases = [float(x) for x in a.phases.split(",")]
     gains = [float(x) for x in a.gains.split(",")]
-    cfg = DEMOS["tracking"]
+    cfg = dict(DEMOS["tracking"])
+    if a.limit is not None:
+        cfg["limit"] = float(a.limit)
     out = {"cells": []}
     t_all = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="bench-robust-") as tmp:
@@ -134,15 +202,26 @@ def main() -> None:
             for g in gains:
                 err = ModelError(ph, g)
                 cell = {"phase_deg": ph, "gain": g, "exact_best_pct": _exact_best(cfg, err)}
-                cell["loop"] = _run_cell(cfg, key, T, tmp / f"loop-{ph:g}-{g:g}", err,
-                                         steps=a.steps)
-                if not a.no_baseline:
+                if not a.no_loop:
+                    cell["loop"] = _run_cell(cfg, key, T, tmp / f"loop-{ph:g}-{g:g}", err,
+                                             steps=a.steps)
+                if not a.no_by_hand:
+                    cell["by_hand"] = _by_hand_cell(cfg, T, tmp / f"hand-{ph:g}-{g:g}", err,
+                                                    a.steps)
+                if not a.no_baseline and not a.no_loop:
                     cell["frozen"] = _run_cell(cfg, key, T, tmp / f"frozen-{ph:g}-{g:g}", err,
                                                steps=3, update_tmatrix=False, guard=False,
                                                first_gain=1.0, floor_z=None)
                 out["cells"].append(cell)
                 if not a.json:
                     _print_cell(cell)
+        if a.forty:
+            out["forty"] = _by_hand_cell(cfg, T, tmp / "hand-forty", ModelError(60.0, 0.6), 40)
+            if not a.json:
+                f = out["forty"]
+                print(f"40 steps by hand at 60 deg / x0.6: {_fmt(f['sequence'])}; worst "
+                      f"{f['worst_ratio']:.3f}x, ranks {min(f['ranks'])}..{max(f['ranks'])}, "
+                      f"stop {f['stop']}", flush=True)
     out["wall_s"] = time.monotonic() - t_all
     out["verdict"] = _verdict(out["cells"], a.steps)
     if a.json:
@@ -159,10 +238,15 @@ def _fmt(seq):
 
 
 def _print_cell(c):
-    lp = c["loop"]
-    line = (f"phase {c['phase_deg']:5.0f} gain {c['gain']:4.2f} | exact best {c['exact_best_pct']:5.1f} % | "
-            f"loop: {_fmt(lp['sequence']):<34s} best {lp['best_pct']:5.1f} %, worst "
-            f"{lp['worst_ratio']:.2f}x, stop {lp['stop']}")
+    line = f"phase {c['phase_deg']:5.0f} gain {c['gain']:4.2f} | exact best {c['exact_best_pct']:5.1f} %"
+    if "loop" in c:
+        lp = c["loop"]
+        line += (f" | loop: {_fmt(lp['sequence']):<34s} best {lp['best_pct']:5.1f} %, worst "
+                 f"{lp['worst_ratio']:.2f}x, stop {lp['stop']}")
+    if "by_hand" in c:
+        bh = c["by_hand"]
+        line += (f" | by hand: {_fmt(bh['sequence']):<34s} best {bh['best_pct']:5.1f} %, worst "
+                 f"{bh['worst_ratio']:.2f}x, rank >= {bh['min_rank']}, stop {bh['stop'][:40]}")
     if "frozen" in c:
         fr = c["frozen"]
         line += f" | frozen T: {_fmt(fr['sequence'])} worst {fr['worst_ratio']:.2f}x"
@@ -171,6 +255,28 @@ def _print_cell(c):
 
 def _verdict(cells, steps):
     lines = []
+    hand = [c for c in cells if "by_hand" in c]
+    if hand:
+        w = max(hand, key=lambda c: c["by_hand"]["worst_ratio"])
+        lines.append(f"by hand: worst recording {w['by_hand']['worst_ratio']:.3f}x the baseline "
+                     f"(phase {w['phase_deg']:g}, gain {w['gain']:g}); goal <= 1.25x; lowest "
+                     f"rank {min(c['by_hand']['min_rank'] or 0 for c in hand)}")
+        for ph, g, n in ((60.0, 0.6, 6), (100.0, 0.5, 8)):
+            c = next((c for c in hand if c["phase_deg"] == ph and c["gain"] == g), None)
+            if c is not None:
+                s90 = c["by_hand"]["steps_to_90"]
+                lines.append(f"by hand at {ph:g} deg / x{g:g}: >= 90 % "
+                             + (f"after step {s90}" if s90 else "never") + f" (goal within {n}; "
+                             f"exact best within the limit {c['exact_best_pct']:.1f} %)")
+        both = [c for c in hand if "loop" in c]
+        if both:
+            d = max(both, key=lambda c: abs(c["loop"]["best_pct"] - c["by_hand"]["best_pct"]))
+            lines.append(f"loop vs by hand, best reduction: largest difference "
+                         f"{abs(d['loop']['best_pct'] - d['by_hand']['best_pct']):.1f} points "
+                         f"(phase {d['phase_deg']:g}, gain {d['gain']:g})")
+    cells = [c for c in cells if "loop" in c]
+    if not cells:
+        return lines
     reach = [c for c in cells if abs(c["phase_deg"]) <= 90.0]
     ok = [c for c in reach if c["loop"]["best_pct"] >= 90.0]
     limited = [c for c in reach if c["loop"]["best_pct"] < 90.0 and c["exact_best_pct"] < 92.0]

@@ -497,7 +497,8 @@ def identify(files, mode: str, signals=None, harmonics=(1,), hub: bool = False, 
     # the rank T resolves as identified: a later T (updated, or read back) that resolves
     # fewer directions is refused by the controller (proposal.check_resolves)
     obs = tm.observability()
-    tm.quality["rank"] = {"effective_rank": int(obs.rank), "snr_min": float(obs.snr_min)}
+    tm.quality["rank"] = {"effective_rank": int(obs.rank), "snr_min": float(obs.snr_min),
+                          "resolved": int(np.sum(obs.snr >= 2.0 * obs.snr_min))}
     if P is not None and np.all(np.isfinite(P)):
         tm.trace_bound = float(np.trace(P)) * float(
             _defaults.get(defaults, "identification.update_trace_ratio"))

@@ -424,9 +424,10 @@ def check_resolves(tm, obs) -> None:
 
     A rank-0 T (every direction below the rank rule's noise) truncates to round-off: its
     "optimum" is a corner of the limits chosen by noise. A T whose effective rank fell
-    below the rank it had when it was identified (``quality.rank``, recorded by
-    :func:`hhcctl.pipelines.identification.identify`) has lost a direction to its own
-    uncertainty: a step along what remains would be solved from a model that no longer
+    below the rank it had when it was identified (``quality.rank.resolved``, recorded by
+    :func:`hhcctl.pipelines.identification.identify`: the directions resolved with a
+    margin, at least twice the threshold, so that a marginal direction crossing it under
+    a gain change is not a refusal) has lost a direction to its own uncertainty: a step along what remains would be solved from a model that no longer
     describes what it did. Both are refusals, not steps.
 
     Parameters
@@ -448,12 +449,12 @@ def check_resolves(tm, obs) -> None:
                            f"{obs.noise[0]:.3g}, rank rule {obs.snr_min:g}x): no step from it; "
                            "identify again", tm.path)
     ident = (tm.quality or {}).get("rank") or {}
-    want, snr = ident.get("effective_rank"), ident.get("snr_min", RANK_SNR)
+    want, snr = ident.get("resolved", ident.get("effective_rank")), ident.get("snr_min", RANK_SNR)
     if isinstance(want, int) and isinstance(snr, (int, float)) and snr > 0:
         now = obs.rank if float(snr) == obs.snr_min else tm.observability(float(snr)).rank
         if now < want:
             raise RefusedError(f"T resolves {now} of {n} control directions, below the {want} "
-                               f"it resolved when identified: its uncertainty grew past the "
+                               f"it resolved clearly when identified: its uncertainty grew past the "
                                "gain of a direction; no step from it; identify again", tm.path)
 
 

@@ -251,6 +251,7 @@ def test_solve_refuses_a_t_that_resolves_nothing_or_less_than_when_identified(wo
     d, paths, base, T, F0 = work
     doc = json.loads((d / "T.json").read_text())
     assert doc["quality"]["rank"]["effective_rank"] == 4        # this plant resolves all 4
+    assert doc["quality"]["rank"]["resolved"] == 4              # each by more than 2 x 3
     s = np.linalg.svd(np.array(doc["T"], float)[:, :4], compute_uv=False)
     P = np.array(doc["covariance"]["P"], float)
     nv_sum = sum(doc["covariance"]["noise_var"])
@@ -275,5 +276,6 @@ def test_solve_refuses_a_t_that_resolves_nothing_or_less_than_when_identified(wo
     (tmp_path / "T1.json").write_text(json.dumps(doc))
     r = _run("solve", "--tmatrix", tmp_path / "T1.json", base, "--limit", "0.3",
              "-o", tmp_path / "p.json")
-    assert r.exit_code == 1 and "below the 4 it resolved when identified" in r.output, r.output
+    assert r.exit_code == 1 and "below the 4 it resolved clearly when identified" in r.output, \
+        r.output
     assert r.output.count("\n") == 1

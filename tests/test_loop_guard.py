@@ -129,3 +129,97 @@ def test_the_guard_alone_reverts_and_stops_when_t_is_never_updated():
     ratios, actions = _run(150.0, 1.0, update=False, guard=True, steps=6)
     assert "revert" in actions and actions[-1] == "stop"
     assert ratios[-1] <= 1.05                           # left at the best point recorded
+
+
+# -- by hand: the step policy rebuilt from T's update history (issue 20) ---------------
+
+def _by_hand(phase, gain, steps, *, seed=0, noise=1.5, limit=0.6):
+    """solve -> apply -> record -> identify --prior -> solve, through the library calls the
+    commands make (StepPolicy.from_tmatrix, the rank check, the controller with the
+    policy's gain, update_from_point) on F = F0 + T_true gamma + noise."""
+    from hhcctl.pipelines.identification import update_from_point
+    from hhcctl.pipelines.proposal import check_resolves
+    from hhcctl.pipelines.step_policy import StepPolicy
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    T, F0 = tracking_plant(seed)
+    T_true = rotate_rows(T, ROWS, phase, gain)
+    rng = np.random.default_rng(seed)
+    plant = lambda g: F0 + T_true @ g + noise * rng.normal(size=8)  # noqa: E731
+    tm = TMatrix(mode="tracking", rows=ROWS, columns=LABELS, populated=[True] * 4, T=T.copy(),
+                 F0=F0.copy(), P=np.eye(4) * 5.0, noise_var=np.full(8, noise ** 2),
+                 trace_bound=200.0)
+    obs = tm.observability()
+    tm.quality["rank"] = {"effective_rank": obs.rank, "snr_min": 3.0,
+                          "resolved": int(np.sum(obs.snr >= 6.0))}
+    g = np.zeros(4)
+    F = plant(g)
+    base = load_norm(ROWS, F)
+    tm = update_from_point(tm, g, F, anchor=True, record={"sha256": "base"}).tmatrix
+    ratios, rules, ranks = [], [], []
+    for k in range(steps):
+        nxt = StepPolicy.from_tmatrix(tm).next()
+        rules.append(nxt.rule)
+        if nxt.action == "stop":
+            break
+        if nxt.action == "revert":
+            gn = np.array(nxt.revert_to)
+        else:
+            obs = tm.observability()
+            check_resolves(tm, obs)
+            spec = ControlSpec.from_defaults("tracking", LABELS, ROWS, obs.truncate(tm.active),
+                                             limit, thrust="free", weight_T=tm.active)
+            gn = Controller(spec).step(nxt.gain * F, g).gamma
+        F = plant(gn)
+        tm = update_from_point(tm, gn, F, record={"sha256": f"{k:064x}"}).tmatrix
+        ranks.append(tm.observability().rank)
+        ratios.append(load_norm(ROWS, F) / base)
+        g = gn
+    return ratios, rules, ranks
+
+
+@pytest.mark.parametrize("phase,gain,within", [(60.0, 0.6, 6), (100.0, 0.5, 8)])
+def test_by_hand_on_a_plant_it_was_not_identified_on(phase, gain, within):
+    ratios, rules, ranks = _by_hand(phase, gain, within)
+    assert rules[0] == "first-step"
+    assert max(ratios) <= 1.25, ratios
+    assert min(ratios[:within]) <= 0.10, ratios            # >= 90 % within the steps
+    assert min(ranks) >= 2
+
+
+def test_forty_steps_by_hand_never_rise_and_never_lose_the_rank():
+    """The issue's flaw of the loop's old update: at forgetting 0.8 with near-zero steps P
+    grew x1.25 per step; the rank fell to 0 at step 35 and steps 36-37 gave -40.7 % and
+    -157.9 %."""
+    ratios, rules, ranks = _by_hand(60.0, 0.6, 40)
+    assert len(ratios) == 40 and "stop" not in rules
+    assert max(ratios) <= 1.25, ratios
+    assert min(ranks) >= 2, ranks
+
+
+def test_the_policy_reverts_then_stops_from_t_history_as_the_loop_does():
+    """A T whose response is turned 150 deg is never corrected (updates off): the policy
+    rebuilt from the history reverts after the first rise and stops after the second,
+    with the revert's recording not judged as a step."""
+    from hhcctl.pipelines.identification import update_from_point
+    from hhcctl.pipelines.step_policy import StepPolicy
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    T, F0 = tracking_plant(0)
+    tm = TMatrix(mode="tracking", rows=ROWS, columns=LABELS, populated=[True] * 4, T=T.copy(),
+                 F0=F0.copy(), P=np.eye(4) * 5.0, noise_var=np.full(8, 1.0), trace_bound=200.0)
+    g0 = np.zeros(4)
+    tm = update_from_point(tm, g0, F0, anchor=True, record={"sha256": "b"}).tmatrix
+    assert StepPolicy.from_tmatrix(tm).next().rule == "first-step"
+    up = lambda tm, g, F, sha: update_from_point(tm, g, F, record={"sha256": sha},  # noqa
+                                                 correct=False).tmatrix
+    g1 = np.array([0.1, 0.0, -0.1, 0.0])
+    tm = up(tm, g1, 1.6 * F0, "s1")                           # the loads rose
+    nxt = StepPolicy.from_tmatrix(tm).next()
+    assert nxt.action == "revert" and nxt.rule == "revert" and nxt.revert_to == [0.0] * 4
+    tm = up(tm, g0, F0, "r1")                                  # the revert's recording
+    nxt = StepPolicy.from_tmatrix(tm).next()
+    assert nxt.action == "step" and nxt.rule == "damped" and nxt.gain == pytest.approx(0.07)
+    tm = up(tm, np.array([0.0, 0.05, 0.0, -0.05]), 1.5 * F0, "s2")   # rose again
+    nxt = StepPolicy.from_tmatrix(tm).next()
+    assert nxt.action == "stop" and "rose again" in nxt.reason

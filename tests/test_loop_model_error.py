@@ -18,6 +18,7 @@ from hhcctl.journal import read_journal
 from hhcctl.loop.semi_closed import LoopSettings, run_loop
 from hhcctl.pipelines.excitation import make_schedule
 from hhcctl.pipelines.identification import identify
+from hhcctl.pipelines.tmatrix import TMatrix
 
 SCENARIO = "paper-hover-tracking"
 
@@ -120,3 +121,28 @@ def test_loop_refuses_a_t_file_for_other_rows(prior, tmp_path):
             "loop", "--rig", rig.rig_address, "--key", str(key), "--mode", "hhc", "--limit",
             "0.3", "--tmatrix", str(T), "--auto-approve", "--workdir", str(tmp_path / "run")])
     assert r.exit_code == 2 and "T file is for mode tracking" in r.output
+
+
+def test_too_few_identification_points_are_a_refusal_before_any_step(prior, tmp_path):
+    """Issue 26: ``loop --ident-points 4`` identified 4 columns and the intercept from 5
+    points exactly, and crashed (exit 3, a NaN at the JSON writer) at the T update after
+    step 1; a resume pushed step 2. Now the run stops with one line before any step, and
+    a resume is refused (the run ended)."""
+    from hhcctl.errors import InputError, RefusedError
+
+    _, key = prior
+    wd = tmp_path / "run"
+    settings = dict(key=str(key), mode="tracking", limit=0.3, ident_points=4, steps=2,
+                    revs=16, thrust_compensation=True, auto_approve=True, workdir=str(wd),
+                    operator="test", seed=5)
+    with start_in_thread(SCENARIO, key, port=0, speed=2000.0,
+                         export_dir=tmp_path / "export") as rig:
+        with pytest.raises(RefusedError, match="no finite noise variance.*at least 6 points"):
+            run_loop(LoopSettings(rig=rig.rig_address, **settings))
+        with pytest.raises(InputError, match="already ended.*no finite noise variance"):
+            run_loop(LoopSettings(rig=rig.rig_address, **settings), resume=True)
+    ev = _journal(wd)
+    assert not [e for e in ev if e["event"] in ("proposal", "pushed", "t_updated")]
+    assert [e["reason"] for e in ev if e["event"] == "stop"] == ["refused"]
+    for f in (wd / "tmatrix").glob("*.json"):                 # valid JSON: NaN as null
+        TMatrix.read(f)
