@@ -60,6 +60,7 @@ DEFAULTS: dict[str, object] = {
     "controller.thrust_compensation": False,
     "controller.max_step": None,               # deg, |gamma_{k+1} - gamma_k| <= max_step
     "controller.min_adjust": 0.0,              # L1 penalty on the change (N^2/deg scale, relative)
+    "controller.cautious": True,               # the step pays T's own uncertainty: dgamma^T (sum_i w_i sigma_i^2) P dgamma
     "controller.rank_snr": 3.0,                # rank rule: keep directions of T with gain >= this x their noise; 0 = off
     "controller.solver": "clarabel",
     "controller.limit_tol": 1.0e-9,            # deg: limits must hold to this in verification

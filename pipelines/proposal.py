@@ -543,6 +543,17 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         constraint=constraint, form=form, max_step=max_step, min_adjust=min_adjust,
         w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp,
         weight_T=tm.active)
+    P_ = None if tm.P is None else np.asarray(tm.P, float)
+    nv_ = None if tm.noise_var is None else np.asarray(tm.noise_var, float)
+    if get("cautious", None) and P_ is not None and nv_ is not None \
+            and P_.shape == (len(labels),) * 2 and np.all(np.isfinite(P_)) \
+            and np.all(np.isfinite(nv_)):
+        # the expected extra load norm of the step from T's own error (cov(T[i,:]) =
+        # sigma_i^2 P): the change shrinks where T is uncertain, not where it is known
+        w = np.asarray(spec.w_F, dtype=float)
+        if w.ndim == 0:
+            w = np.array([0.0 if r.endswith(".0") else float(w) for r in tm.rows])
+        spec.cautious = float(np.sum(w * nv_)) * P_
     if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
         # HHC harmonics leave the mean thrust alone to first order; nothing to hold
         spec.thrust = "free"

@@ -279,3 +279,25 @@ def test_solve_refuses_a_t_that_resolves_nothing_or_less_than_when_identified(wo
     assert r.exit_code == 1 and "below the 4 it resolved clearly when identified" in r.output, \
         r.output
     assert r.output.count("\n") == 1
+
+
+def test_the_cautious_term_shortens_the_step_where_t_is_uncertain(work, tmp_path):
+    """With T's noise grown (all directions still resolved) the step pays
+    dgamma^T (sum_i sigma_i^2) P dgamma and comes out shorter than without the term; at the
+    identification's own noise the term changes the answer by far less."""
+    from hhcctl.pipelines.proposal import propose
+
+    d, paths, base, T, F0 = work
+    tm = TMatrix.read(d / "T.json")
+    snr = tm.observability().snr
+    tm.noise_var = tm.noise_var * (snr[-1] / 8.0) ** 2      # weakest direction at 8x its noise
+    tm.write(tmp_path / "T.json")
+    step = lambda t, dflt: np.abs(np.array(propose(t, base, 0.3, thrust="free",  # noqa: E731
+                                                   defaults=dflt).gamma_deg)).sum()
+    from hhcctl.pipelines.defaults import DEFAULTS
+
+    off = {**DEFAULTS, "controller.cautious": False}
+    plain, cautious = step(tmp_path / "T.json", off), step(tmp_path / "T.json", None)
+    assert cautious < 0.995 * plain, (cautious, plain)
+    near = step(d / "T.json", None) / step(d / "T.json", off)
+    assert abs(near - 1.0) < 0.2 * (1.0 - cautious / plain)
