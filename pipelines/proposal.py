@@ -553,7 +553,10 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         w = np.asarray(spec.w_F, dtype=float)
         if w.ndim == 0:
             w = np.array([0.0 if r.endswith(".0") else float(w) for r in tm.rows])
-        spec.cautious = float(np.sum(w * nv_)) * P_
+        # within the observable directions only: coupled to the truncated ones, it would
+        # buy a lower cost by moving where T predicts nothing
+        Pk = obs.directions[:obs.rank].T @ obs.directions[:obs.rank]
+        spec.cautious = float(np.sum(w * nv_)) * (Pk @ P_ @ Pk)
     if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
         # HHC harmonics leave the mean thrust alone to first order; nothing to hold
         spec.thrust = "free"
