@@ -111,11 +111,16 @@ class Journal:
     Parameters
     ----------
     path : str or os.PathLike
+    listener : callable(entry), optional
+        Told of every entry once it is on disk (the live view, hhcctl.live); it must
+        only queue and return. One that raises is counted (``listener_faults``).
     """
 
-    def __init__(self, path):
+    def __init__(self, path, listener=None):
         self.path = os.fspath(path)
         self._checked = False
+        self.listener = listener
+        self.listener_faults = 0
 
     def read(self) -> JournalContents:
         """The journal's contents (empty when the file does not exist yet)."""
@@ -176,4 +181,9 @@ class Journal:
             os.close(fd)
         if new:
             fsync_dir(os.path.dirname(os.path.abspath(self.path)))
+        if self.listener is not None:
+            try:
+                self.listener(entry)
+            except Exception:  # the view must never stop the run
+                self.listener_faults += 1
         return entry

@@ -400,6 +400,11 @@ class Rig:
         self.plant_fault = ""
         self._pending_ops: list = []
         self._plant_settled = bool(plant.settled)
+        #: Optional observer ``f(rig, revs)`` called after each revolution's book-keeping,
+        #: in the serving thread (the live view, hhcctl.live): it must only queue and
+        #: return. An observer that raises is counted, never lets the rig stop.
+        self.on_revolution = None
+        self.observer_faults = 0
         self._setup_summary()
 
     # ------------------------------------------------------------------ set-up
@@ -791,6 +796,11 @@ class Rig:
         self.rev_index = int(np.asarray(revs.rev_index).reshape(-1)[-1])
         self.plant_time_ns += self._period_ns
         self._progress_recording(revs)
+        if self.on_revolution is not None:
+            try:
+                self.on_revolution(self, revs)
+            except Exception:  # a fault of the view must not stop the rig
+                self.observer_faults += 1
         if self._subs:
             return self._stream(revs, getattr(self, "_step_now", self._clock()))
         return []
@@ -887,7 +897,9 @@ class Rig:
                 "counters": {"accepted": dict(self.accepted), "refused": dict(self.refused)},
                 "commands_applied": self.commands_applied, "last_command_id": self.last_command_id,
                 "watchdog": {"armed": self.watchdog_armed, "timeout_s": self.limits.watchdog_s,
-                             "trips": self.watchdog_trips},
+                             "trips": self.watchdog_trips,
+                             "last_feed_age_s": ((self._clock() - self._last_hb) * 1e-9
+                                                 if self._last_hb else None)},
                 "recording": None if self._active is None else self._active.report(),
                 "rev_index": self.rev_index, "revolutions": self.revolutions,
                 "plant_time_s": self.plant_time_ns * 1e-9, "n_blades": self.n_blades,

@@ -21,10 +21,14 @@ FORBIDDEN = {
                        "hhcctl.reporting", "hhcctl.campaign"),
     "hhcctl.pipelines": ("hhcctl.hil", "hhcctl.cli", "hhcctl.loop", "hhcctl.reporting",
                          "hhcctl.campaign"),
-    "hhcctl.hil": ("hhcctl.cli", "hhcctl.loop", "hhcctl.reporting", "hhcctl.campaign"),
+    "hhcctl.hil": ("hhcctl.cli", "hhcctl.loop", "hhcctl.reporting", "hhcctl.campaign",
+                   "hhcctl.live"),
     "hhcctl.reporting": ("hhcctl.cli",),
-    "hhcctl.loop.semi_closed": ("hhcctl.cli", "hhcctl.reporting"),
+    "hhcctl.loop.semi_closed": ("hhcctl.cli", "hhcctl.reporting", "hhcctl.live"),
     "hhcctl.loop": ("hhcctl.cli",),
+    # the live view observes the rig and the loop through callbacks: it imports neither
+    # the loop nor the CLI, and the rig and the loop never import it
+    "hhcctl.live": ("hhcctl.cli", "hhcctl.loop", "hhcctl.reporting", "hhcctl.campaign"),
 }
 
 #: the package root: below every layer, imports none of them

@@ -7,7 +7,8 @@ The public names are re-exported here; import them from this package
   and ``hhcctl.Revolution`` wire constants, the protobuf and JSON schemas, metadata CRCs,
   the counts-from-values rule;
 - :mod:`~hhcctl.formats.mcap.writer` — :func:`write_mcap`, :class:`McapWriteResult`,
-  :class:`HarmonicsTopic` (the caller's harmonics for ``/balance/harmonics``);
+  :class:`HarmonicsTopic` (the caller's harmonics for ``/balance/harmonics``),
+  :class:`ArchiveEncoder` (the messages of revolutions, without a file; the live view's too);
 - :mod:`~hhcctl.formats.mcap.reader` — :func:`read_mcap`: the record walk, every CRC
   checked, salvage of damaged and truncated archives;
 - :mod:`~hhcctl.formats.mcap.samples` — :class:`McapChunks`, the lazy chunked sample source;
@@ -33,6 +34,7 @@ from hhcctl.formats.mcap.schema import (
 )
 from hhcctl.formats.mcap.writer import (
     DEFAULT_PRODUCER,
+    ArchiveEncoder,
     HarmonicsTopic,
     McapWriteResult,
     write_mcap,
@@ -44,6 +46,7 @@ __all__ = [
     "McapChunks",
     "McapWriteResult",
     "HarmonicsTopic",
+    "ArchiveEncoder",
     "DEFAULT_PRODUCER",
     "TOPIC_REVOLUTION",
     "TOPIC_HARMONICS",

@@ -107,11 +107,12 @@ def revolution_descriptor_set() -> bytes:
     return file_descriptor_set("hhcctl/revolution.proto", "hhcctl", [channel, revolution])
 
 
-def harmonic_keys(signals, harmonics) -> list[str]:
+def harmonic_keys(signals, harmonics, phase: bool = False) -> list[str]:
     """Keys of the coefficient fields of a harmonics message, in message order.
 
     ``SIG_0`` is the mean; for n >= 1 ``SIG_nc``, ``SIG_ns`` and ``SIG_namp``
-    (conventions.md: x_nc, x_ns and A_n = hypot(x_nc, x_ns)).
+    (conventions.md: x_nc, x_ns and A_n = hypot(x_nc, x_ns)), and with ``phase``
+    ``SIG_nphase`` (atan2(x_ns, x_nc) in degrees, [0, 360), the angle the clock plots use).
     """
     out = []
     for sig in signals:
@@ -120,11 +121,16 @@ def harmonic_keys(signals, harmonics) -> list[str]:
                 out.append(f"{sig}_0")
             else:
                 out += [f"{sig}_{n}c", f"{sig}_{n}s", f"{sig}_{n}amp"]
+                if phase:
+                    out.append(f"{sig}_{n}phase")
     return out
 
 
-def harmonics_json_schema(signals, units: dict, harmonics) -> bytes:
-    """JSON Schema of ``hhcctl.Harmonics`` for the given signals and orders."""
+def harmonics_json_schema(signals, units: dict, harmonics, phase: bool = False) -> bytes:
+    """JSON Schema of ``hhcctl.Harmonics`` for the given signals and orders.
+
+    ``phase`` adds the ``SIG_nphase`` fields (:func:`harmonic_keys`).
+    """
     props = {
         "rev_index": {"type": "integer", "description": "DAQ revolution counter"},
         "t_pulse_ns": {"type": "integer", "description": "1/rev pulse, ns after start_utc"},
@@ -146,6 +152,10 @@ def harmonics_json_schema(signals, units: dict, harmonics) -> bytes:
                                     "description": f"{sig} {n}/rev sine coefficient, {unit}"}
             props[f"{sig}_{n}amp"] = {"type": "number",
                                       "description": f"{sig} {n}/rev amplitude, {unit}"}
+            if phase:
+                props[f"{sig}_{n}phase"] = {
+                    "type": "number",
+                    "description": f"{sig} {n}/rev phase atan2(s, c), deg in [0, 360)"}
     schema = {"$schema": "https://json-schema.org/draft/2020-12/schema",
               "title": SCHEMA_HARMONICS, "type": "object", "properties": props}
     return json.dumps(schema, separators=(",", ":")).encode("utf-8")

@@ -68,7 +68,7 @@ from hhcctl.formats.mcap.schema import (
 )
 from hhcctl.formats.recording import Recording
 
-__all__ = ["write_mcap", "McapWriteResult", "HarmonicsTopic", "DEFAULT_PRODUCER"]
+__all__ = ["write_mcap", "McapWriteResult", "HarmonicsTopic", "ArchiveEncoder", "DEFAULT_PRODUCER"]
 
 #: Producer named in the MCAP header's ``library`` and the layout's ``writer`` when the
 #: caller names none (the CLI passes ``"hhcctl <version>"``).
@@ -93,10 +93,15 @@ class HarmonicsTopic:
         (a Fourier projection): the writer calibrates the coefficients of the counts
         (times scale, plus offset on the mean), the scaling ``hhcctl analyze`` uses, so
         the archive holds the numbers the analysis gives.
+    phase : bool
+        Also write ``SIG_nphase`` (atan2(s, c), deg in [0, 360)) for n >= 1; the run
+        timeline and the live view do (docs/live.md), ``hhcctl convert`` of a recording
+        does not, so its archives stay as they were.
     """
 
     orders: Sequence[int]
     coefficients: Callable
+    phase: bool = False
 
     def __post_init__(self):
         try:
@@ -286,6 +291,9 @@ def _harmonic_messages(counts, rec, topic: HarmonicsTopic, keys, loads, rev_inde
             else:
                 cols.append(np.stack([c[:, k, i], s[:, k, i], np.hypot(c[:, k, i], s[:, k, i])],
                                      axis=1))
+                if topic.phase:
+                    cols.append(np.mod(np.degrees(np.arctan2(s[:, k, i], c[:, k, i])),
+                                       360.0)[:, None])
     table = np.concatenate(cols, axis=1)
     over = ((counts == -32768) | (counts == 32767)).any(axis=1).sum(axis=1)
     hz = np.where(period > 0, 1e9 / np.maximum(period, 1), 0.0)
@@ -297,6 +305,76 @@ def _harmonic_messages(counts, rec, topic: HarmonicsTopic, keys, loads, rev_inde
         doc.update(zip(keys, table[r].tolist()))
         out.append(json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8"))
     return out
+
+
+class ArchiveEncoder:
+    """The archive's messages for revolutions of one recording layout, without a file.
+
+    :func:`write_mcap` writes with it, and the live view (:mod:`hhcctl.live`) publishes
+    with it, so a revolution has one encoding wherever it goes.
+
+    Parameters
+    ----------
+    rec : Recording
+        Gives the header (channels, scale, offset, calibration, S); its samples are not read.
+    harmonics : HarmonicsTopic, optional
+        Orders and coefficients of the harmonics messages (none without it).
+
+    Raises
+    ------
+    InputError
+        A harmonic at or above the Nyquist order S/2.
+    """
+
+    def __init__(self, rec: Recording, harmonics: HarmonicsTopic | None = None):
+        if harmonics is not None and not isinstance(harmonics, HarmonicsTopic):
+            raise InputError(f"harmonics must be a HarmonicsTopic or None, got {harmonics!r}")
+        self.rec = rec
+        self.harmonics = harmonics
+        S = rec.samples_per_rev
+        self.orders = list(harmonics.orders) if harmonics is not None else []
+        if self.orders and self.orders[-1] >= S // 2:
+            raise InputError(f"harmonic {self.orders[-1]} is at or above the Nyquist order "
+                             f"{S // 2} for {S} samples/rev")
+        self.names, self._loads = _signals_for_harmonics(rec)
+        self.signals = self.names + [l for l, _ in self._loads]
+        units = {ch.name: ch.unit for ch in rec.channels}
+        units.update({l: ("N" if l.startswith("F") else "N*m") for l, _ in self._loads})
+        self.units = units
+        phase = harmonics is not None and harmonics.phase
+        self._keys = harmonic_keys(self.signals, self.orders, phase)
+        # Empty strings are omitted, as proto3 serializers do (canonical bytes).
+        self._heads = [field_string(F_CH_NAME, ch.name)
+                       + (field_string(F_CH_UNIT, ch.unit) if ch.unit else b"")
+                       for ch in rec.channels]
+        self._azimuth = field_packed_float32(F_AZIMUTH, 360.0 * np.arange(S) / S)
+
+    def revolution_schema(self) -> tuple[str, str, bytes]:
+        """``(name, schema encoding, data)`` of ``hhcctl.Revolution`` (message encoding protobuf)."""
+        return SCHEMA_REVOLUTION, "protobuf", revolution_descriptor_set()
+
+    def harmonics_schema(self) -> tuple[str, str, bytes]:
+        """``(name, schema encoding, data)`` of ``hhcctl.Harmonics`` (message encoding json)."""
+        phase = self.harmonics is not None and self.harmonics.phase
+        return (SCHEMA_HARMONICS, "jsonschema",
+                harmonics_json_schema(self.signals, self.units, self.orders, phase))
+
+    def encode(self, counts, rev_index, t_pulse_ns, period_ns, status):
+        """Messages of R revolutions: ``(revolutions, harmonics)``, lists of bytes.
+
+        ``counts`` is int16 ``(R, S, C)``; the other arrays have length R. ``harmonics``
+        is None without a :class:`HarmonicsTopic`.
+        """
+        counts = np.asarray(counts)
+        ri, tp = np.asarray(rev_index), np.asarray(t_pulse_ns)
+        pe, st = np.asarray(period_ns), np.asarray(status)
+        revs = _revolution_messages(counts, ri, tp, pe, st, self.rec.scale, self.rec.offset,
+                                    self._heads, self._azimuth)
+        harms = None
+        if self.harmonics is not None:
+            harms = _harmonic_messages(counts, self.rec, self.harmonics, self._keys,
+                                       self._loads, ri, tp, pe, st)
+        return revs, harms
 
 
 def write_mcap(recording_or_path, out_path, *, compression: str = "zstd",
@@ -344,18 +422,10 @@ def write_mcap(recording_or_path, out_path, *, compression: str = "zstd",
     ctype = _compression_type(compression)
     if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1024:
         raise InputError(f"chunk_size must be an integer of at least 1024 bytes, got {chunk_size!r}")
-    if harmonics is not None and not isinstance(harmonics, HarmonicsTopic):
-        raise InputError(f"harmonics must be a HarmonicsTopic or None, got {harmonics!r}")
+    encoder = ArchiveEncoder(rec, harmonics)
     S, C = rec.samples_per_rev, len(rec.channels)
-    orders = list(harmonics.orders) if harmonics is not None else []
-    if orders and orders[-1] >= S // 2:
-        raise InputError(f"harmonic {orders[-1]} is at or above the Nyquist order "
-                         f"{S // 2} for {S} samples/rev")
-    names, loads = _signals_for_harmonics(rec)
-    signals = names + [l for l, _ in loads]
-    units = {ch.name: ch.unit for ch in rec.channels}
-    units.update({l: ("N" if l.startswith("F") else "N*m") for l, _ in loads})
-    keys = harmonic_keys(signals, orders)
+    orders = encoder.orders
+    names = encoder.names
 
     base = _epoch_ns(rec.start_utc)
     time_base = base if base is not None else 0
@@ -367,8 +437,7 @@ def write_mcap(recording_or_path, out_path, *, compression: str = "zstd",
         w = Writer(f, chunk_size=chunk_size, compression=ctype, enable_crcs=True,
                    enable_data_crcs=True)
         w.start(profile="", library=producer)
-        rev_schema = w.register_schema(SCHEMA_REVOLUTION, "protobuf",
-                                       revolution_descriptor_set())
+        rev_schema = w.register_schema(*encoder.revolution_schema())
         rev_ch = w.register_channel(TOPIC_REVOLUTION, "protobuf", rev_schema)
         layout = {
             "format": ARCHIVE_FORMAT, "version": ARCHIVE_VERSION,
@@ -378,8 +447,7 @@ def write_mcap(recording_or_path, out_path, *, compression: str = "zstd",
         }
         harm_ch = None
         if harmonics is not None:
-            harm_schema = w.register_schema(SCHEMA_HARMONICS, "jsonschema",
-                                            harmonics_json_schema(signals, units, orders))
+            harm_schema = w.register_schema(*encoder.harmonics_schema())
             harm_ch = w.register_channel(TOPIC_HARMONICS, "json", harm_schema)
             layout.update(harmonics_topic=TOPIC_HARMONICS, harmonics_channel_id=harm_ch)
         layout.update(time_base_ns=time_base, time_base_known=base is not None,
@@ -388,23 +456,15 @@ def write_mcap(recording_or_path, out_path, *, compression: str = "zstd",
         w.add_metadata(META_DAMAGE, signed_metadata(dataclasses.asdict(rec.damage)))
         w.add_metadata(META_ARCHIVE, signed_metadata(layout))
 
-        scale = rec.scale
-        offset = rec.offset
-        # Empty strings are omitted, as proto3 serializers do (canonical bytes).
-        heads = [field_string(F_CH_NAME, ch.name)
-                 + (field_string(F_CH_UNIT, ch.unit) if ch.unit else b"")
-                 for ch in rec.channels]
-        azimuth = field_packed_float32(F_AZIMUTH, 360.0 * np.arange(S) / S)
         per_batch = max(1, _WRITE_BATCH_BYTES // (2 * S * C))
         for pos, counts in rec.iter_chunks(per_batch):
             ri = rec.rev_index[pos]
             tp = rec.t_pulse_ns[pos]
             pe = rec.period_ns[pos]
             st = rec.status[pos]
-            revs = _revolution_messages(counts, ri, tp, pe, st, scale, offset, heads,
-                                        azimuth)
-            harms = (_harmonic_messages(counts, rec, harmonics, keys, loads, ri, tp, pe, st)
-                     if harmonics is not None else [None] * len(revs))
+            revs, harms = encoder.encode(counts, ri, tp, pe, st)
+            if harms is None:
+                harms = [None] * len(revs)
             times = (np.uint64(time_base) + tp.astype(np.uint64)).tolist()
             seqs = ri.tolist()
             for t, seq, rb, hb in zip(times, seqs, revs, harms):

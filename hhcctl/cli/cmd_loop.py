@@ -8,8 +8,8 @@ import click
 
 from hhcctl.cli.arguments import DEGREES, SEED, FiniteFloat, count
 from hhcctl.cli.options import (config_option, echo_json, harmonics_option, json_option,
-                                limit_option, one_harmonic, require_rig, revs_option,
-                                rig_options, settle_option, signals_option)
+                                limit_option, live_option, one_harmonic, require_rig,
+                                revs_option, rig_options, settle_option, signals_option)
 
 __all__ = ["loop_cmd", "demo_cmd"]
 
@@ -76,11 +76,14 @@ _printer = _printer_to()
 @config_option
 @click.option("--resume", "resume", type=click.Path(file_okay=False, exists=True),
               help="Continue the run journaled in this work folder.")
+@live_option
+@click.option("--timeline/--no-timeline", "timeline", default=True, show_default=True,
+              help="Write run.mcap in the work folder as the run goes (docs/live.md).")
 @json_option
 def loop_cmd(rig, key_path, timeout_s, mode, limit, ident_points, steps, target, workdir,
              auto_approve, operator, signals, harmonics, revs, thrust, thrust_compensation,
              constraint, solver, update_t, tmatrix, forgetting, no_guard, first_gain, seed,
-             floor_z, settle, config, resume, as_json):
+             floor_z, settle, config, resume, live, timeline, as_json):
     """Run the paper's sequence against a rig: baseline, identification, controller steps.
 
     Each proposal is shown and asked for (semi-closed loop) unless --auto-approve.
@@ -122,14 +125,21 @@ def loop_cmd(rig, key_path, timeout_s, mode, limit, ident_points, steps, target,
         if auto_approve:
             click.echo("closed loop: every proposal will be applied without asking (--auto-approve)",
                        err=as_json)
+    from hhcctl.cli.cmd_live import report_live, start_live
     from hhcctl.cli.progress import progress
 
-    with progress("rig recording", "revs", as_json=as_json) as bar:
-        printer = _printer_to(err=as_json, bar=bar)
-        confirm = None if auto_approve else (
-            lambda proposal, status: click.confirm("Apply to rig?", default=False, err=as_json))
-        res = run_loop(settings, resume=bool(resume), on_event=printer, confirm=confirm,
-                       on_progress=bar)
+    session = start_live(live, timeline=timeline) if (live is not None or timeline) else None
+    try:
+        with progress("rig recording", "revs", as_json=as_json) as bar:
+            printer = _printer_to(err=as_json, bar=bar)
+            confirm = None if auto_approve else (
+                lambda proposal, status: click.confirm("Apply to rig?", default=False, err=as_json))
+            res = run_loop(settings, resume=bool(resume), on_event=printer, confirm=confirm,
+                           on_progress=bar,
+                           on_journal=session.journal_listener(settings.workdir) if session else None)
+    finally:
+        if session is not None:
+            report_live(session)
     if as_json:
         echo_json(dataclasses.asdict(res))
     else:
@@ -155,8 +165,12 @@ def loop_cmd(rig, key_path, timeout_s, mode, limit, ident_points, steps, target,
                    "and scaled by GAIN.")
 @click.option("--steps", type=count(0, 100), default=None,
               help="Controller steps at most (default 3).")
+@live_option
+@click.option("--timeline/--no-timeline", "timeline", default=True, show_default=True,
+              help="Write run.mcap in the work folder as the run goes (docs/live.md).")
 @json_option
-def demo_cmd(workdir, hhc, speed, seed, no_plots, limit, model_error, steps, as_json):
+def demo_cmd(workdir, hhc, speed, seed, no_plots, limit, model_error, steps, live, timeline,
+             as_json):
     """Run the source paper's test end to end on an in-process emulated META rig.
 
     Starts the emulator on loopback with a fresh key, runs the loop with thrust
@@ -166,9 +180,17 @@ def demo_cmd(workdir, hhc, speed, seed, no_plots, limit, model_error, steps, as_
     from hhcctl.hil.model_error import parse_model_error
     from hhcctl.loop.demo import run_demo
 
+    from hhcctl.cli.cmd_live import report_live, start_live
+
     err = parse_model_error(model_error) if model_error is not None else None
-    res = run_demo(workdir, hhc=hhc, speed=speed, seed=seed, on_event=_printer_to(err=as_json),
-                   plots=not no_plots, limit=limit, model_error=err, steps=steps)
+    session = start_live(live, timeline=timeline) if (live is not None or timeline) else None
+    try:
+        res = run_demo(workdir, hhc=hhc, speed=speed, seed=seed, on_event=_printer_to(err=as_json),
+                       plots=not no_plots, limit=limit, model_error=err, steps=steps,
+                       observer=session)
+    finally:
+        if session is not None:
+            report_live(session)
     if as_json:
         import dataclasses
 

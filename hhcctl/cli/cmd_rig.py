@@ -11,8 +11,8 @@ import click
 
 from hhcctl.cli import text
 from hhcctl.cli.arguments import SECONDS, SEED, FiniteFloat, count
-from hhcctl.cli.options import (echo_json, json_option, model_error_options, revs_option,
-                                rig_client, rig_options)
+from hhcctl.cli.options import (echo_json, json_option, live_option, model_error_options,
+                                revs_option, rig_client, rig_options)
 from hhcctl.cli.progress import progress
 
 __all__ = ["keygen_cmd", "rig_cmd", "push_cmd", "record_cmd"]
@@ -60,8 +60,9 @@ def rig_cmd():
 @click.option("--log-max-bytes", type=count(4096, 1 << 40), default=16 << 20, show_default=True,
               help="Rotate the --log file at this size (one old file is kept).")
 @model_error_options
+@live_option
 def serve_cmd(scenario, key_path, bind, port, limits_path, export_dir, speed, seed, duration_s, log_path,
-              log_max_bytes, response_phase_deg, response_gain):
+              log_max_bytes, response_phase_deg, response_gain, live):
     """Run the META rig emulator on UDP (loopback by default).
 
     Quiet by default: one line when it starts, then nothing, so it can run in the
@@ -99,12 +100,22 @@ def serve_cmd(scenario, key_path, bind, port, limits_path, export_dir, speed, se
     sys.setswitchinterval(2e-4)
     host, p = server.address
     click.echo(f"rig emulator: scenario {scenario}, {host}:{p}, speed {speed:g}x, export {export_dir}", err=True)
+    session = None
     try:
+        if live is not None:
+            from hhcctl.cli.cmd_live import start_live
+
+            session = start_live(live, name=f"hhcctl rig {scenario}")
+            session.observe_rig(rig)
         server.serve(duration_s)
     except KeyboardInterrupt:  # pragma: no cover - interactive
         pass
     finally:
         server.close()
+        if session is not None:
+            from hhcctl.cli.cmd_live import report_live
+
+            report_live(session)
 
 
 @rig_cmd.command("status")

@@ -46,6 +46,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("hhcctl.cli.cmd_loop", "demo_cmd", "Run the source paper's test end to end on an in-process emulated rig."),
     "plot": ("hhcctl.cli.cmd_plot", "plot_cmd", "Draw imbalance, progression, harmonic, T-matrix or clock plots."),
     "report": ("hhcctl.cli.cmd_plot", "report_cmd", "Write a self-contained HTML report of a loop's work folder."),
+    "live": ("hhcctl.cli.cmd_live", "live_cmd", "The Foxglove live view: write its layout."),
 }
 
 

@@ -24,7 +24,7 @@ from hhcctl.errors import HhcctlError, InputError
 
 __all__ = ["AliasOption", "json_option", "harmonics_option", "signals_option", "revs_option",
            "rev_range_option", "rig_options", "config_option", "limit_option", "echo_json",
-           "one_harmonic", "rig_client", "require_rig"]
+           "one_harmonic", "rig_client", "require_rig", "live_option"]
 
 
 class AliasOption(click.Option):
@@ -47,6 +47,24 @@ def json_option(func):
     """``--json``: one JSON document on stdout (parameter ``as_json``)."""
     return click.option("--json", "as_json", is_flag=True,
                         help="Print the result as one JSON document.")(func)
+
+
+def live_option(func):
+    """``--live [HOST:]PORT``: the read-only Foxglove live view (parameter ``live``)."""
+
+    def parse(ctx, param, value):
+        if value is None:
+            return None
+        from hhcctl.live.publisher import parse_live_address
+
+        try:
+            return parse_live_address(value)
+        except HhcctlError as exc:
+            raise _bad(param, exc) from None
+
+    return click.option("--live", "live", metavar="[HOST:]PORT", default=None, callback=parse,
+                        help="Publish to Foxglove on this WebSocket port (loopback unless "
+                             "HOST is given; read-only; docs/live.md).")(func)
 
 
 def harmonics_option(default=None, help="Orders n: a range 0-5, a list 1,4, or both 1,3-5.",

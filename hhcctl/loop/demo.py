@@ -88,7 +88,7 @@ def _goal_reduction(loop, goal_signal: str) -> float:
 
 def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: int | None = None,
              on_event=None, plots: bool = True, limit: float | None = None, model_error=None,
-             steps: int | None = None, update_tmatrix: bool = True) -> DemoResult:
+             steps: int | None = None, update_tmatrix: bool = True, observer=None) -> DemoResult:
     """Start an emulated rig on loopback with a fresh key and run the loop against it.
 
     Parameters
@@ -118,6 +118,9 @@ def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: in
         Controller steps at most (the demo's three by default).
     update_tmatrix : bool
         The loop's update of T after every step.
+    observer : object, optional
+        The live view (:class:`hhcctl.live.session.LiveSession`): told of the rig
+        (``observe_rig(rig)``) and of the run's journal (``journal_listener(workdir)``).
 
     Returns
     -------
@@ -171,7 +174,10 @@ def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: in
                f"{model_error.phase_deg:g} deg and scaled x{model_error.gain:g}")
         say("rig", f"emulated META rig ({cfg['scenario']}) on {rig.rig_address}{err}, "
                    f"closed loop: every proposal is approved automatically")
-        loop = run_loop(settings(rig, wd, tmatrix=tfile), on_event=on_event)
+        if observer is not None:
+            observer.observe_rig(rig.server.rig)
+        loop = run_loop(settings(rig, wd, tmatrix=tfile), on_event=on_event,
+                        on_journal=None if observer is None else observer.journal_listener(wd))
     red = _goal_reduction(loop, cfg["goal_signal"])
     thrust_pct = loop.steps[-1].thrust_change_pct if loop.steps else float("nan")
     ok = red >= cfg["goal_pct"]

@@ -306,7 +306,7 @@ class _Stop(Exception):
 class _Run:
     """State of one run, rebuilt from the journal on resume."""
 
-    def __init__(self, s: LoopSettings, run_id: str, on_event, confirm):
+    def __init__(self, s: LoopSettings, run_id: str, on_event, confirm, on_journal=None):
         from hhcctl.hil.client import RigClient
         from hhcctl.hil.keys import load_key
         from hhcctl.journal import Journal
@@ -317,7 +317,7 @@ class _Run:
         self.on_event = on_event or (lambda kind, text, **kw: None)
         self.on_progress = None
         self.confirm = confirm
-        self.journal = Journal(self.wd / JOURNAL)
+        self.journal = Journal(self.wd / JOURNAL, listener=on_journal)
         self.push_journal = self.wd / PUSH_JOURNAL
         self.key = load_key(s.key)
         self.client = RigClient(s.rig, self.key, timeout_s=s.rig_timeout_s)
@@ -498,7 +498,7 @@ def _gamma_from(controls: dict, mode: str) -> list:
 
 
 def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, confirm=None,
-             on_progress=None) -> LoopResult:
+             on_progress=None, on_journal=None) -> LoopResult:
     """Run the semi-closed loop (see the module docstring).
 
     Parameters
@@ -517,6 +517,8 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     on_progress : callable(done, total), optional
         While the rig records a point: revolutions recorded so far and the revolutions
         asked for (a progress line during the loop's waits; the library never prints).
+    on_journal : callable(entry), optional
+        Told of each journal entry once it is on disk (the live view, docs/live.md).
 
     Returns
     -------
@@ -545,7 +547,7 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     lock = RunLock(wd).acquire()
     try:
         s, run_id = _settings_of_run(settings, wd, resume)
-        run = _Run(s, run_id, on_event, confirm)
+        run = _Run(s, run_id, on_event, confirm, on_journal)
         run.lock = lock
         run.on_progress = on_progress
         try:

@@ -1,0 +1,59 @@
+"""``hhcctl live layout``, and the live view's start line shared by ``rig serve``, ``loop``, ``demo``."""
+
+from __future__ import annotations
+
+import click
+
+from hhcctl.cli.options import echo_json, json_option
+
+__all__ = ["live_cmd", "start_live", "report_live"]
+
+
+def start_live(live, timeline=None, *, err: bool = True, name: str = "hhcctl"):
+    """Open the live session of a command and say where it listens (one line on stderr).
+
+    A host other than loopback gets its own line: anyone who can reach it can watch.
+    """
+    from hhcctl.live.session import open_session
+
+    session = open_session(live, timeline=timeline, name=name)
+    if session.server is not None:
+        addr = session.server.address
+        click.echo(f"live: Foxglove -> Open connection -> {addr.url} (read-only; "
+                   "layout: hhcctl live layout -o hhcctl.json)", err=err)
+        if addr.exposed:
+            click.echo(f"live: listening on {addr.host}, not loopback: anyone who can reach "
+                       f"this address can watch the run (nothing can be sent to the rig)",
+                       err=err)
+    return session
+
+
+def report_live(session, err: bool = True) -> None:
+    """Close the session and print one line on what it published and dropped."""
+    s = session.close()
+    dropped = sum(s.dropped.values())
+    if s.timeline:
+        click.echo(f"timeline: {s.timeline} ({sum(s.messages.values())} messages)", err=err)
+    if s.url or dropped or s.faults:
+        click.echo(f"live: {s.published} messages published, {dropped} events dropped, "
+                   f"{s.faults} faults", err=err)
+
+
+@click.group("live")
+def live_cmd():
+    """The Foxglove live view: its layout."""
+
+
+@live_cmd.command("layout")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="The Foxglove layout JSON to write (Foxglove: Layouts -> Import from file).")
+@json_option
+def layout_cmd(output, as_json):
+    """Write the Foxglove layout shipped with hhcctl (1/rev amplitudes, clock, controls, loop, log)."""
+    from hhcctl.live.layout import write_layout
+
+    res = write_layout(output)
+    if as_json:
+        echo_json(res)
+        return
+    click.echo(f"wrote {res['path']} ({len(res['panels'])} panels)")

@@ -1,0 +1,266 @@
+"""The live publisher: events in, messages out to a Foxglove server and/or ``run.mcap``.
+
+The rig and the loop hand their events (a revolution, a journal entry) to
+:meth:`Publisher.submit`, which only appends them to a bounded queue and returns: the
+encoding, the file writes and the WebSocket sends happen in the publisher's own thread,
+so the rig and the loop never wait for it. A full queue drops its oldest event and
+counts it (``dropped``, per source, in ``/rig/state``'s ``live``).
+
+Slow clients are the Foxglove server's business: each client has its own bounded
+backlog (``message_backlog_size``), the oldest data message is dropped when it is
+full, and a client that cannot even take the control messages is disconnected. A
+client can slow neither this thread nor the rig.
+
+The server is read-only: it advertises no capability (no client publishing, no
+parameters, no services, no time or playback control); the SDK answers a client that
+tries any of them with an error status and acts on nothing (docs/live.md).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from hhcctl.errors import InputError
+from hhcctl.live.topics import Message, Topic
+
+__all__ = ["Publisher", "FoxgloveSink", "LiveAddress", "parse_live_address", "DEFAULT_LIVE_PORT",
+           "QUEUE_LIMITS", "BACKLOG"]
+
+log = logging.getLogger("hhcctl.live")
+
+#: Foxglove's usual port.
+DEFAULT_LIVE_PORT = 8765
+#: Events queued per source before the oldest is dropped.
+QUEUE_LIMITS = {"rig": 64, "loop": 4096}
+#: Messages queued per WebSocket client before its oldest data message is dropped.
+BACKLOG = 256
+#: Longest wait for new events before the publisher flushes the timeline, s.
+_IDLE_S = 0.2
+
+
+@dataclass(frozen=True)
+class LiveAddress:
+    """Where the live server listens: ``host`` and ``port``; ``exposed`` when not loopback."""
+
+    host: str
+    port: int
+
+    @property
+    def exposed(self) -> bool:
+        return self.host not in ("127.0.0.1", "localhost", "::1")
+
+    @property
+    def url(self) -> str:
+        """The WebSocket URL Foxglove's "Open connection" takes."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+
+def parse_live_address(text: str) -> LiveAddress:
+    """``[HOST:]PORT`` as a :class:`LiveAddress` (loopback unless a host is given).
+
+    Raises
+    ------
+    InputError
+        Not a port in 0..65535, or an empty host.
+    """
+    text = str(text).strip()
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host = "127.0.0.1"
+    host = host.strip("[]")
+    if sep and not host:
+        raise InputError(f"--live {text!r}: empty host (use PORT or HOST:PORT)")
+    try:
+        p = int(port)
+    except ValueError:
+        raise InputError(f"--live {text!r}: the port must be an integer (use PORT or HOST:PORT)") from None
+    if not 0 <= p <= 65535:
+        raise InputError(f"--live {text!r}: port {p} is not in 0..65535")
+    return LiveAddress(host, p)
+
+
+class FoxgloveSink:
+    """A read-only Foxglove WebSocket server (foxglove-sdk) as a sink of messages.
+
+    Parameters
+    ----------
+    address : LiveAddress
+        ``port`` 0 picks a free one (see :attr:`port`).
+    name : str
+        The server's name shown by Foxglove.
+    backlog : int
+        Messages queued per client before its oldest data message is dropped.
+
+    Raises
+    ------
+    InputError
+        foxglove-sdk is not installed (extra ``live``), or the address cannot be bound.
+    """
+
+    def __init__(self, address: LiveAddress, name: str = "hhcctl", backlog: int = BACKLOG):
+        try:
+            import foxglove
+        except ImportError:
+            raise InputError("--live needs the foxglove-sdk package "
+                             "(pip install 'hhcctl[live]')") from None
+        self._fg = foxglove
+        self._ctx = foxglove.Context()
+        try:
+            # No capability at all: clients can subscribe and nothing else.
+            self._server = foxglove.start_server(
+                name=name, host=address.host, port=address.port, capabilities=[],
+                supported_encodings=[], services=None, context=self._ctx,
+                message_backlog_size=int(backlog))
+        except Exception as exc:  # the SDK raises its own error types for a bad bind
+            raise InputError(f"--live: cannot listen on {address.host}:{address.port}: {exc}") from None
+        self.address = LiveAddress(address.host, int(self._server.port))
+        self._channels: dict = {}
+
+    @property
+    def port(self) -> int:
+        return self.address.port
+
+    def write(self, msg: Message) -> None:
+        ch = self._channels.get(msg.topic)
+        if ch is None:
+            t: Topic = msg.topic
+            schema = self._fg.Schema(name=t.schema_name, encoding=t.schema_encoding,
+                                     data=t.schema_data)
+            ch = self._channels[t] = self._fg.Channel(t.name, message_encoding=t.message_encoding,
+                                                      schema=schema, context=self._ctx)
+        ch.log(msg.data, log_time=msg.log_time)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._server.stop()
+
+
+class Publisher:
+    """Bounded event queues, one worker thread, any number of sinks.
+
+    Parameters
+    ----------
+    sinks : list
+        Objects with ``write(Message)``, ``flush()`` and ``close()``
+        (:class:`FoxgloveSink`, :class:`hhcctl.live.timeline.McapSink`).
+    limits : dict, optional
+        Events queued per source (:data:`QUEUE_LIMITS`).
+
+    Notes
+    -----
+    :meth:`submit` ``(source, build)`` queues ``build``, a callable that returns the
+    messages of one event; it runs in the worker thread. A build that raises is counted
+    (``faults``) and logged on the ``hhcctl.live`` logger; the run goes on.
+    """
+
+    def __init__(self, sinks, limits: dict | None = None):
+        self.sinks = list(sinks)
+        limits = dict(QUEUE_LIMITS, **(limits or {}))
+        self._queues = {k: collections.deque() for k in limits}
+        self._limits = limits
+        self.dropped = {k: 0 for k in limits}
+        self.published = 0
+        self.faults = 0
+        self.last_fault = ""
+        self._cond = threading.Condition()
+        self._stop = False
+        self._busy = False
+        self._thread = threading.Thread(target=self._work, name="hhcctl-live", daemon=True)
+        self._thread.start()
+
+    def submit(self, source: str, build) -> None:
+        """Queue one event of ``source`` (``"rig"`` or ``"loop"``); never blocks on a sink."""
+        with self._cond:
+            q = self._queues[source]
+            if len(q) >= self._limits[source]:
+                q.popleft()
+                self.dropped[source] += 1
+            q.append(build)
+            self._cond.notify()
+
+    def stats(self) -> dict:
+        """``published``, ``dropped`` (per source), ``queued``, ``faults``."""
+        with self._cond:
+            queued = sum(len(q) for q in self._queues.values())
+        return {"published": self.published, "dropped": dict(self.dropped), "queued": queued,
+                "faults": self.faults}
+
+    def _next(self):
+        with self._cond:
+            while True:
+                self._busy = False
+                for q in self._queues.values():
+                    if q:
+                        self._busy = True
+                        return q.popleft()
+                if self._stop:
+                    return None
+                if not self._cond.wait(_IDLE_S):
+                    return False  # idle: time to flush
+
+    def _work(self) -> None:
+        dirty = False
+        while True:
+            build = self._next()
+            if build is None:
+                break
+            if build is False:
+                if dirty:
+                    self._flush()
+                    dirty = False
+                continue
+            try:
+                messages = build()
+            except Exception as exc:  # a bad event must not stop the view of the next
+                self.faults += 1
+                self.last_fault = f"{type(exc).__name__}: {exc}"
+                log.warning("live: event not published: %s", self.last_fault)
+                continue
+            for msg in messages:
+                for sink in self.sinks:
+                    try:
+                        sink.write(msg)
+                    except Exception as exc:
+                        self.faults += 1
+                        self.last_fault = f"{type(exc).__name__}: {exc}"
+                        log.warning("live: %s", self.last_fault)
+                self.published += 1
+            dirty = True
+        self._flush()
+
+    def _flush(self) -> None:
+        for sink in self.sinks:
+            try:
+                sink.flush()
+            except Exception as exc:
+                self.faults += 1
+                self.last_fault = f"{type(exc).__name__}: {exc}"
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Wait until every queued event is published (tests, a clean stop)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._cond:
+                if not self._busy and not any(self._queues.values()):
+                    return True
+            time.sleep(0.01)
+        return False
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Publish what is queued, stop the thread, close every sink."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(timeout)
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as exc:
+                log.warning("live: closing %s: %s", type(sink).__name__, exc)
