@@ -112,8 +112,9 @@ class Journal:
     ----------
     path : str or os.PathLike
     listener : callable(entry), optional
-        Told of every entry once it is on disk (the live view, hhcctl.live); it must
-        only queue and return. One that raises is counted (``listener_faults``).
+        Told of every entry once it is on disk, as :func:`read_journal` would give it
+        (the live view, hhcctl.live); it must only queue and return. One that raises is
+        counted (``listener_faults``).
     """
 
     def __init__(self, path, listener=None):
@@ -183,7 +184,8 @@ class Journal:
             fsync_dir(os.path.dirname(os.path.abspath(self.path)))
         if self.listener is not None:
             try:
-                self.listener(entry)
+                # the entry as a reader of the file gets it (sorted keys, null for NaN)
+                self.listener(json.loads(line))
             except Exception:  # the view must never stop the run
                 self.listener_faults += 1
         return entry

@@ -141,20 +141,39 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
 
 
 @click.command("convert")
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("file", type=click.Path())
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="The MCAP archive to write.")
-@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd",
-              show_default=True, help="Chunk compression.")
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default=None,
+              help="Chunk compression [default: zstd; lz4 for a work folder, as run.mcap].")
 @harmonics_option(default="0-8", help="Orders on /balance/harmonics, e.g. 0-8 or 1,4.")
 @click.option("--chunk-size", type=click.IntRange(1024, 1 << 30), default=1 << 20, show_default=True,
               help="Uncompressed bytes per MCAP chunk.")
 @json_option
 def convert_cmd(file, output, compression, harmonics, chunk_size, as_json):
-    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on (see docs/mcap.md)."""
+    """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on (see docs/mcap.md).
+
+    FILE may be a loop's work folder: its run timeline is written, the file ``run.mcap``
+    the run wrote as it went (docs/live.md).
+    """
     import dataclasses
+    import os
 
     from hhcctl import __version__
+
+    if os.path.isdir(file):
+        from hhcctl.live.timeline import convert_workfolder
+
+        res = convert_workfolder(file, output, compression=compression or "lz4",
+                                 producer=f"hhcctl {__version__}")
+        if as_json:
+            echo_json(res.to_json())
+            return
+        click.echo(f"{res.path}: {res.entries} journal entries, {res.messages} messages")
+        for fault in res.faults:
+            click.echo(f"  not shown: {fault}", err=True)
+        return
+    compression = compression or "zstd"
     from hhcctl.formats.mcap import HarmonicsTopic, write_mcap
     from hhcctl.pipelines.harmonics import block_coefficients
 

@@ -38,6 +38,8 @@ DEFAULT_LIVE_PORT = 8765
 QUEUE_LIMITS = {"rig": 64, "loop": 4096}
 #: Messages queued per WebSocket client before its oldest data message is dropped.
 BACKLOG = 256
+#: Pause after advertising a channel made by its first message, s (clients subscribe).
+_ADVERTISE_S = 0.3
 #: Longest wait for new events before the publisher flushes the timeline, s.
 _IDLE_S = 0.2
 
@@ -95,6 +97,10 @@ class FoxgloveSink:
         The server's name shown by Foxglove.
     backlog : int
         Messages queued per client before its oldest data message is dropped.
+    topics : sequence of Topic
+        Advertised at once, so a client subscribed before the first message gets it
+        (a channel made by its first message is advertised with it, and a client
+        subscribes only after the advertisement: that first message reaches no one).
 
     Raises
     ------
@@ -102,7 +108,8 @@ class FoxgloveSink:
         foxglove-sdk is not installed (extra ``live``), or the address cannot be bound.
     """
 
-    def __init__(self, address: LiveAddress, name: str = "hhcctl", backlog: int = BACKLOG):
+    def __init__(self, address: LiveAddress, name: str = "hhcctl", backlog: int = BACKLOG,
+                 topics=()):
         try:
             import foxglove
         except ImportError:
@@ -120,20 +127,29 @@ class FoxgloveSink:
             raise InputError(f"--live: cannot listen on {address.host}:{address.port}: {exc}") from None
         self.address = LiveAddress(address.host, int(self._server.port))
         self._channels: dict = {}
+        for t in topics:
+            self._channel(t)
 
     @property
     def port(self) -> int:
         return self.address.port
 
-    def write(self, msg: Message) -> None:
-        ch = self._channels.get(msg.topic)
+    def _channel(self, t: Topic):
+        ch = self._channels.get(t)
         if ch is None:
-            t: Topic = msg.topic
             schema = self._fg.Schema(name=t.schema_name, encoding=t.schema_encoding,
                                      data=t.schema_data)
             ch = self._channels[t] = self._fg.Channel(t.name, message_encoding=t.message_encoding,
                                                       schema=schema, context=self._ctx)
-        ch.log(msg.data, log_time=msg.log_time)
+        return ch
+
+    def write(self, msg: Message) -> None:
+        if msg.topic not in self._channels:
+            self._channel(msg.topic)
+            # A channel made now is advertised now; clients subscribe on seeing it. Its
+            # first messages wait that long (in the publisher's thread, never the rig's).
+            time.sleep(_ADVERTISE_S)
+        self._channels[msg.topic].log(msg.data, log_time=msg.log_time)
 
     def flush(self) -> None:
         pass

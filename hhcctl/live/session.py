@@ -15,6 +15,7 @@ from hhcctl.journal import read_journal
 from hhcctl.live.publisher import FoxgloveSink, LiveAddress, Publisher, parse_live_address
 from hhcctl.live.rig_feed import RigFeed
 from hhcctl.live.timeline import RUN_MCAP, LoopTimeline, McapSink
+from hhcctl.live.topics import FIXED_TOPICS
 
 __all__ = ["LiveSession", "open_session", "SessionSummary"]
 
@@ -122,7 +123,7 @@ def open_session(live: str | LiveAddress | None = None, *, timeline=False,
     server = None
     if live is not None:
         addr = live if isinstance(live, LiveAddress) else parse_live_address(live)
-        server = FoxgloveSink(addr, name=name)
+        server = FoxgloveSink(addr, name=name, topics=FIXED_TOPICS)
     sink = None
     if timeline is True:
         sink = McapSink(None)

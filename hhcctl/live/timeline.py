@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hhcctl import __version__
 from hhcctl.errors import FormatError, InputError
 from hhcctl.formats.mcap import ArchiveEncoder, HarmonicsTopic
 from hhcctl.formats.tedas import read_tdx
@@ -290,7 +291,7 @@ class McapSink:
     """
 
     def __init__(self, path, *, chunk_size: int = 1 << 20, compression: str = "lz4",
-                 producer: str = "hhcctl"):
+                 producer: str = f"hhcctl {__version__}"):
         from mcap.writer import CompressionType
 
         self.path = None if path is None else os.fspath(path)
@@ -379,7 +380,7 @@ class ConvertResult:
 
 
 def convert_workfolder(workdir, out_path, *, compression: str = "lz4",
-                       producer: str = "hhcctl") -> ConvertResult:
+                       producer: str = f"hhcctl {__version__}") -> ConvertResult:
     """Write a loop work folder's timeline as MCAP after the run (what ``run.mcap`` holds).
 
     Parameters

@@ -36,6 +36,7 @@ __all__ = [
     "LOOP_TMATRIX",
     "LOOP_LOG",
     "LOG_LEVELS",
+    "FIXED_TOPICS",
     "log_time_of",
 ]
 
@@ -204,6 +205,10 @@ LOOP_LOG = Topic("/loop/log", "json", "foxglove.Log", "jsonschema", json.dumps({
         "file": {"type": "string", "description": "Filename"},
         "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
     }}, separators=(",", ":"), sort_keys=True).encode())
+
+#: The topics whose schema does not depend on a recording's layout (advertised at start).
+FIXED_TOPICS = (RIG_STATE, LOOP_STATE, LOOP_PROPOSAL, LOOP_PUSH, LOOP_VERDICT, LOOP_TMATRIX,
+                LOOP_LOG)
 
 #: foxglove.LogLevel values.
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
