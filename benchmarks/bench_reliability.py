@@ -21,6 +21,13 @@ Everything runs on 127.0.0.1 against emulated rigs this script starts and stops:
 7. the CLI fuzz of ``tests/test_cli_bad_input.py``: cases, exit codes, hangs,
    partial files (the test asserts; here the figures are printed).
 
+Campaign faults (issue 26; ``--campaign-only`` runs this area alone): one bit flipped at
+offsets all over both tables of a campaign (held: refused in one line naming the file,
+or read back exactly as written; broke: a changed value, another error); ``campaign
+analyze --resume`` on tables with five flips in the pages, a flip in the footer and one in
+the recordings table (held: exit 2, one line naming the file, nothing written); a second
+campaign on a locked ``-o`` (held: exit 1, one line). Printed as cases / held / broke.
+
 The machine may be shared: every timing has its baseline from the same run.
 
 Usage: ``python benchmarks/bench_reliability.py [--quick] [--kills N] [--fuzz N] [--out FILE.json]``.
@@ -357,13 +364,99 @@ def cli_fuzz(n: int) -> dict:
     return figures
 
 
+def campaign_faults(flips_per_file: int = 400) -> dict:
+    """The campaign-table faults: cases / held / broke (``tests/test_campaign_integrity.py``
+    holds the same cases as assertions)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import numpy as np
+
+    import test_campaign_integrity as T
+    from hhcctl.campaign import table as tb
+    from hhcctl.campaign.engine import analyze_recording
+    from hhcctl.errors import FormatError
+    from hhcctl.pipelines.excitation import make_schedule
+    from synthetic_plant import tracking_plant, write_schedule
+
+    t0 = time.perf_counter()
+    held, broke = 0, {}
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        Tm, F0 = tracking_plant(0)
+        files = write_schedule(root, Tm, F0, make_schedule("tracking", 0.3, 6, seed=1).points,
+                               noise=0.5)
+        out = root / "c.parquet"
+        facts = tb.facts_path_for(out)
+        with tb.CampaignWriter(out, T.OPTIONS.to_json(), row_group_rows=9) as w:
+            for i, f in enumerate(files):
+                o = analyze_recording(i, str(f), str(f), T.OPTIONS)
+                w.write(o.rows, o.facts)
+        pristine = {out: out.read_bytes(), facts: facts.read_bytes()}
+        ref = T._content(out)
+        for target, data in pristine.items():
+            for off in T._offsets(data, max(1, len(data) // flips_per_file)):
+                b = bytearray(data)
+                b[off] ^= 0x10
+                target.write_bytes(bytes(b))
+                try:
+                    ok = T._content(out) == ref
+                    why = "" if ok else "changed values read back"
+                except FormatError as exc:
+                    ok = str(exc).startswith(str(target)) and "\n" not in str(exc)
+                    why = "" if ok else f"refused without naming the file: {exc}"
+                except Exception as exc:  # noqa: BLE001 - a case that breaks is counted
+                    ok, why = False, f"{type(exc).__name__}: {exc}"
+                if ok:
+                    held += 1
+                else:
+                    broke[f"{target.name}@{off}"] = why[:200]
+            target.write_bytes(data)
+        rng = np.random.default_rng(7)
+        rows = pristine[out]
+        five = bytearray(rows)
+        for off in rng.choice(np.arange(4, T._data_end(rows)), 5, replace=False):
+            five[off] ^= 0x04
+        footer = bytearray(rows)
+        footer[T._data_end(rows) + 9] ^= 0xFF
+        in_facts = bytearray(pristine[facts])
+        in_facts[T._data_end(pristine[facts]) // 2] ^= 0x20
+        for name, target, damaged in (("resume_five_flips", out, five),
+                                      ("resume_footer_flip", out, footer),
+                                      ("resume_recordings_flip", facts, in_facts)):
+            for p, data in pristine.items():
+                p.write_bytes(data)
+            target.write_bytes(bytes(damaged))
+            r = T._cli(*map(str, files), "-o", str(out), "--harmonics", "0-2", "--workers",
+                       "1", "--resume")
+            lines = r.stderr.strip().splitlines()
+            if (r.returncode == 2 and len(lines) == 1 and str(target) in lines[0]
+                    and target.read_bytes() == bytes(damaged)):
+                held += 1
+            else:
+                broke[name] = f"exit {r.returncode}: {r.stderr.strip()}"[:300]
+        with tb.table_lock(out):
+            r = T._cli(*map(str, files), "-o", str(out), "--workers", "1")
+        lines = r.stderr.strip().splitlines()
+        if r.returncode == 1 and len(lines) == 1 and "another campaign" in lines[0]:
+            held += 1
+        else:
+            broke["second_campaign"] = f"exit {r.returncode}: {r.stderr.strip()}"[:300]
+    return {"cases": held + len(broke), "held": held, "broke": len(broke), "broken": broke,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--kills", type=int, default=None)
     ap.add_argument("--fuzz", type=int, default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--campaign-only", action="store_true", help="run the campaign faults only")
     args = ap.parse_args()
+    if args.campaign_only:
+        r = campaign_faults(100 if args.quick else 400)
+        print(f"campaign faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}")
+        print(json.dumps({"campaign_faults": r}), flush=True)
+        return
     quick = args.quick
     with tempfile.TemporaryDirectory() as d:
         keyfile = str(generate_key(Path(d) / "rig.key"))
@@ -383,6 +476,9 @@ def main() -> None:
         print(json.dumps({"restarts": res["restarts"]}), flush=True)
     res["cli_fuzz"] = cli_fuzz(args.fuzz or (200 if quick else 2000))
     print(json.dumps({"cli_fuzz": res["cli_fuzz"]}), flush=True)
+    res["campaign_faults"] = r = campaign_faults(100 if quick else 400)
+    print(f"campaign faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}",
+          flush=True)
     res["machine"]["loadavg_end"] = os.getloadavg()
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))

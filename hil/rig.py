@@ -41,6 +41,7 @@ from hhcctl.controls import dynamic_list as _dynamic_list
 from hhcctl.errors import InputError
 from hhcctl.input_files import is_finite_number, load_toml
 from hhcctl.hil import protocol as P
+from hhcctl.hil.simulate import utc_stamp
 
 __all__ = ["RigLimits", "Handled", "Rig", "dynamic_vector"]
 
@@ -253,6 +254,7 @@ class _Recording:
     got: int = 0
     result: dict | None = None
     error: str = ""
+    start_ns: int | None = None   # the rig's wall clock at the first recorded revolution
 
     def report(self) -> dict:
         out = {"record_id": self.record_id, "state": self.state, "test_point": self.test_point,
@@ -350,13 +352,18 @@ class Rig:
     clock_ns : callable, optional
         The rig's monotonic clock in ns (``time.monotonic_ns``); injected by tests.
         Watchdog, freshness, rate limits and leases all run on it.
+    wall_clock_ns : callable, optional
+        The rig's wall clock in ns since 1970 UTC (``time.time_ns``): only for the
+        ``start_utc`` stamped on its recordings, never for timing.
     scenario : str, optional
         Name reported in status.
     """
 
     def __init__(self, plant, key: bytes, limits: RigLimits | None = None, *,
-                 export_dir=None, clock_ns=time.monotonic_ns, scenario: str = ""):
+                 export_dir=None, clock_ns=time.monotonic_ns, scenario: str = "",
+                 wall_clock_ns=time.time_ns):
         self.plant = plant
+        self._wall_clock = wall_clock_ns
         self._key = bytes(key)
         self.limits = limits or RigLimits.default()
         self.export_dir = None if export_dir is None else os.fspath(export_dir)
@@ -836,6 +843,8 @@ class Rig:
             if rec.waited >= self.limits.settle_timeout_revs and not self.ramping:
                 rec.state, rec.settled = "recording", False
             return
+        if rec.start_ns is None:
+            rec.start_ns = int(self._wall_clock())
         rec.parts.append(revs)
         rec.got += int(np.asarray(revs.counts).shape[0])
         if rec.got >= rec.revs:
@@ -855,6 +864,10 @@ class Rig:
                                   for p in parts])[: rec.revs]
                for k in ("counts", "rev_index", "t_pulse_ns", "period_ns", "status")}
         header = self.plant.header(test_point=rec.test_point)
+        # Stamped with the rig's clock: the first recorded revolution's pulse is at
+        # start_utc, and the pulse times count from it (the format's "ns after start_utc").
+        header["start_utc"] = utc_stamp(rec.start_ns)
+        cat["t_pulse_ns"] = cat["t_pulse_ns"] - cat["t_pulse_ns"][0]
         header["rig"] = {"record_id": rec.record_id, "settled": rec.settled,
                          "waited_revs": rec.waited, "scenario": self.scenario}
         os.makedirs(self.export_dir, exist_ok=True)

@@ -9,10 +9,12 @@ docs/analysis.md are reproducible from the command line.
 
 from __future__ import annotations
 
+import dataclasses
+import datetime as _dt
+import re
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import dataclasses
 
 import numpy as np
 
@@ -22,12 +24,55 @@ from hhcctl.input_files import is_finite_number
 from hhcctl.hil.controls import HHC_ORDERS
 
 __all__ = ["SimulationResult", "ScheduleSimulation", "simulate", "simulate_schedule", "point_path",
-           "MAX_REVS", "MAX_INPUT_DEG"]
+           "utc_stamp", "parse_start", "check_test_point", "MAX_REVS", "MAX_INPUT_DEG"]
 
 #: Most revolutions one simulated recording holds (about 10 min at 17.5 Hz).
 MAX_REVS = 10000
 #: Largest |offset| or |HHC coefficient| the plant model is asked for, deg.
 MAX_INPUT_DEG = 10.0
+
+
+#: A test point name: what the rig accepts in RECORD (docs/protocol.md).
+_TEST_POINT = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
+
+
+def utc_stamp(ns: int | None = None) -> str:
+    """A recording's ``start_utc``: ISO 8601 UTC to the millisecond, ``Z``-suffixed.
+
+    Parameters
+    ----------
+    ns : int, optional
+        Nanoseconds since 1970 UTC; the wall clock now by default.
+    """
+    ns = time.time_ns() if ns is None else int(ns)
+    t = _dt.datetime.fromtimestamp(ns // 1_000_000_000, _dt.timezone.utc)
+    return t.strftime("%Y-%m-%dT%H:%M:%S") + f".{ns // 1_000_000 % 1000:03d}Z"
+
+
+def parse_start(text: str) -> int:
+    """``--start``: an ISO 8601 time (UTC unless it says otherwise) -> ns since 1970 UTC.
+
+    Raises
+    ------
+    InputError
+        Not such a time.
+    """
+    try:
+        t = _dt.datetime.fromisoformat(str(text).strip().replace("Z", "+00:00"))
+    except ValueError:
+        raise InputError(f"--start {text!r}: expected an ISO 8601 time like "
+                         "2026-05-12T10:31:05Z") from None
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=_dt.timezone.utc)
+    epoch = _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
+    return (t - epoch) // _dt.timedelta(microseconds=1) * 1000
+
+
+def check_test_point(name) -> str:
+    """A test point name as the rig accepts it (1..64 of ``A-Za-z0-9_.:-``)."""
+    if not isinstance(name, str) or not _TEST_POINT.match(name):
+        raise InputError(f"--test-point {name!r}: 1..64 characters of A-Za-z0-9_.:-")
+    return name
 
 
 def _input_deg(v, what: str) -> float:
@@ -61,6 +106,9 @@ class SimulationResult:
         Noise-free mean Fz, N.
     steady : dict
         Noise-free steady harmonics (``label -> value``) at the applied controls.
+    transient_tau_revs : float
+    test_point, start_utc : str
+        The header's identity of the recording.
     """
 
     path: str
@@ -73,11 +121,14 @@ class SimulationResult:
     thrust_N: float
     steady: dict = field(default_factory=dict)
     transient_tau_revs: float = 0.0
+    test_point: str = ""
+    start_utc: str = ""
 
     def summary(self) -> str:
         """One line for the CLI."""
         off = ", ".join(f"{x:+.3f}" for x in self.controls["offsets_deg"])
-        return (f"{self.path}: {self.revolutions} revs of {self.scenario} (seed {self.seed}), "
+        return (f"{self.path}: {self.test_point} at {self.start_utc}, "
+                f"{self.revolutions} revs of {self.scenario} (seed {self.seed}), "
                 f"offsets [{off}] deg, thrust {self.thrust_N:.1f} N, "
                 f"mean Z 1/rev {self.z_1rev_mean_N:.2f} N")
 
@@ -86,6 +137,7 @@ def simulate(scenario_name: str, *, offsets=None, hhc=None, thrust_compensation:
              revs: int = 64, seed: int | None = None, settle: bool = True,
              disturbances: dict | None = None, transient_tau: float = 0.0,
              response_phase_deg: float = 0.0, response_gain: float = 1.0,
+             test_point: str | None = None, start_ns: int | None = None,
              path, on_progress=None) -> SimulationResult:
     """Simulate a scenario at given controls and write a ``.tdx`` recording.
 
@@ -118,6 +170,12 @@ def simulate(scenario_name: str, *, offsets=None, hhc=None, thrust_compensation:
     response_phase_deg, response_gain : float
         Model error: rotate (deg) and scale the response to the controls
         (:mod:`hhcctl.hil.model_error`); recorded in the header's ``simulation``.
+    test_point : str, optional
+        The header's ``test_point`` (the scenario's by default).
+    start_ns : int, optional
+        The header's ``start_utc``, ns since 1970 UTC (:func:`utc_stamp`); the wall clock
+        when the recording is made by default, so that recordings order by time. Give it
+        for a reproducible file (the same arguments then give the same bytes).
     path : str or Path
         Output file (written atomically).
     on_progress : callable(done, total), optional
@@ -138,6 +196,9 @@ def simulate(scenario_name: str, *, offsets=None, hhc=None, thrust_compensation:
     if not (transient_tau >= 0 and np.isfinite(transient_tau)):
         raise InputError(f"transient time constant must be >= 0 revolutions, got {transient_tau}")
     check_output_path(path)  # refused before any work: nothing is written
+    if test_point is not None:
+        check_test_point(test_point)
+    start_utc = utc_stamp(start_ns)
     sc = scenario_name if isinstance(scenario_name, Scenario) else load_scenario(scenario_name)
     if disturbances:
         over = dict(disturbances)
@@ -166,7 +227,8 @@ def simulate(scenario_name: str, *, offsets=None, hhc=None, thrust_compensation:
     c["thrust_compensation"] = bool(thrust_compensation)
     plant.set_controls(c)
     waited = plant.settle() if settle else 0
-    header = plant.header()
+    header = plant.header(test_point=test_point)
+    header["start_utc"] = start_utc
     if error.active:
         header.setdefault("simulation", {})["model_error"] = {
             "response_phase_deg": error.phase_deg, "response_gain": error.gain}
@@ -197,7 +259,8 @@ def simulate(scenario_name: str, *, offsets=None, hhc=None, thrust_compensation:
                             revolutions=int(revs), controls=header["controls"],
                             settled_after=waited, z_1rev_mean_N=amp,
                             thrust_N=float(steady["Fz.0"]), steady=steady,
-                            transient_tau_revs=float(transient_tau))
+                            transient_tau_revs=float(transient_tau),
+                            test_point=str(header["test_point"]), start_utc=start_utc)
 
 
 def _add_transient(plant, header, counts, baseline: dict, tau: float) -> np.ndarray:
@@ -253,7 +316,8 @@ def point_path(path, k: int) -> Path:
 
 def simulate_schedule(scenario_name: str, schedule, *, path, point: int | None = None,
                       revs: int = 64, seed: int | None = None, settle: bool = True,
-                      disturbances: dict | None = None, on_progress=None) -> ScheduleSimulation:
+                      disturbances: dict | None = None, test_point: str | None = None,
+                      start_ns: int | None = None, on_progress=None) -> ScheduleSimulation:
     """Simulate every point of an identification schedule (or one), one recording each.
 
     Point ``k`` (1-based) uses the disturbance seed ``seed + k`` (the scenario's seed by
@@ -269,7 +333,12 @@ def simulate_schedule(scenario_name: str, schedule, *, path, point: int | None =
         given, exactly to ``path``.
     point : int, optional
         Simulate only this point (1-based).
-    revs, settle, disturbances : see :func:`simulate`.
+    revs, settle, disturbances, test_point : see :func:`simulate`.
+    start_ns : int, optional
+        ``start_utc`` of point 1; point k starts ``k - 1`` recordings of ``revs``
+        revolutions at the nominal speed later (so ``--point K`` gives the same file as
+        the whole schedule's K-th). By default each point is stamped with the wall clock
+        when it is made.
     seed : int, optional
     on_progress : callable(done, total), optional
         Revolutions written over all points so far, and the total.
@@ -287,7 +356,9 @@ def simulate_schedule(scenario_name: str, schedule, *, path, point: int | None =
         raise InputError(f"point {point}: the schedule has points 1..{n}",
                          None if isinstance(schedule, Schedule) else str(schedule))
     ks = [int(point)] if point is not None else list(range(1, n + 1))
-    base_seed = RotorPlant(scenario_name, seed=seed).seed
+    base = RotorPlant(scenario_name, seed=seed)
+    base_seed = base.seed
+    rev_ns = 1e9 / float(base.scenario.rotor.nominal_hz)
     results = []
     for j, k in enumerate(ks):
         c = sch.controls(k - 1)
@@ -295,10 +366,12 @@ def simulate_schedule(scenario_name: str, schedule, *, path, point: int | None =
         prog = None if on_progress is None else (
             lambda d, t, j=j: on_progress(j * int(revs) + d, len(ks) * int(revs)))
         out = Path(path) if point is not None else point_path(path, k)
+        start = None if start_ns is None else int(start_ns + round((k - 1) * int(revs) * rev_ns))
         results.append(simulate(scenario_name, offsets=c.get("offsets_deg"), hhc=hhc,
                                 thrust_compensation=bool(c.get("thrust_compensation")),
                                 revs=revs, seed=base_seed + k, settle=settle, path=out,
-                                disturbances=disturbances, on_progress=prog))
+                                disturbances=disturbances, test_point=test_point,
+                                start_ns=start, on_progress=prog))
     return ScheduleSimulation(schedule=str(getattr(schedule, "path", schedule))
                               if not isinstance(schedule, Schedule) else "", points=ks,
                               results=results)

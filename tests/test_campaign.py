@@ -13,6 +13,7 @@ import sys
 import time
 
 import numpy as np
+import pandas as pd
 import pytest
 
 pa = pytest.importorskip("pyarrow")
@@ -96,15 +97,19 @@ def test_rows_equal_analyze_json_file_by_file(recordings, cluster, tmp_path):
             assert r["unit"] == doc["units"][r["signal"]]
             assert r["revolutions_used"] == doc["revolutions"]["used"]
             assert r["revolutions_settling"] == doc["revolutions"].get("settling", 0)
-            assert r["rotor_hz"] == doc["rotor_hz"] and r["start_utc"] == doc["start_utc"]
-            assert r["offsets_deg"] == doc["controls"]["offsets_deg"]
+            assert r["rotor_hz"] == doc["rotor_hz"]
+            assert r["start_utc"] == pd.Timestamp(doc["start_utc"])
+            offsets = doc["controls"]["offsets_deg"]
+            assert r["blades"] == len(offsets)
+            assert [r[f"offset_{b}_deg"] for b in range(1, 9)] == offsets + [None] * 4
             assert r["theta0_deg"] == doc["controls"]["theta0_deg"]
-            assert r["recording_steady"] == doc["steady"]
+            assert r["recording_steady"] == doc["steady"] and r["settled"] == doc["settled"]
+            assert (r["run"], r["phase"], r["phase_index"]) == (None, None, None)
     # files in sorted path order, and each recording's rows together
     order = [r["file"] for r in rows]
     assert order == sorted(order)
     meta = open_campaign(out).metadata
-    assert meta["version"] == 1 and meta["options"]["harmonics"] == [0, 1, 2, 3, 4, 5]
+    assert meta["version"] == 2 and meta["options"]["harmonics"] == [0, 1, 2, 3, 4, 5]
 
 
 def test_damaged_files_named_rest_present_exit_2(recordings, cluster, tmp_path):

@@ -123,8 +123,9 @@ def test_simulate_schedule_one_recording_per_point(tmp_path):
     sch = tmp_path / "s.json"
     assert run(cli, ["excite", "--mode", "tracking", "--limit", "0.3", "--points", "3", "--seed", "4",
                      "-o", str(sch)]).exit_code == 0
+    start = ["--start", "2026-05-12T10:31:05Z"]  # reproducible: else each file says when it was made
     r = run(cli, ["simulate", "--scenario", "ideal-hover", "--schedule", str(sch), "--revs", "2",
-                  "-o", str(tmp_path / "id.tdx"), "--json"])
+                  "-o", str(tmp_path / "id.tdx"), "--json", *start])
     assert r.exit_code == 0, r.output
     doc = json.loads(r.output)
     assert [Path(x["path"]).name for x in doc["recordings"]] == ["id01.tdx", "id02.tdx", "id03.tdx"]
@@ -134,7 +135,7 @@ def test_simulate_schedule_one_recording_per_point(tmp_path):
         np.testing.assert_allclose(rec.controls["offsets_deg"], pts[k], atol=1e-9)
     # --point K writes exactly that point: the same bytes as the full run's K-th file
     r = run(cli, ["simulate", "--scenario", "ideal-hover", "--schedule", str(sch), "--point", "2",
-                  "--revs", "2", "-o", str(tmp_path / "p2.tdx")])
+                  "--revs", "2", "-o", str(tmp_path / "p2.tdx"), *start])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "p2.tdx").read_bytes() == (tmp_path / "id02.tdx").read_bytes()
     r = run(cli, ["simulate", "--scenario", "ideal-hover", "--schedule", str(sch), "--point", "4",

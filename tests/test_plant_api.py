@@ -120,9 +120,10 @@ def test_stop_zeroes_dynamic_inputs_and_keeps_primary():
 
 
 def test_same_seed_same_bits_other_seed_other_bits(tmp_path):
-    a = simulate("paper-hover-hhc", revs=6, path=tmp_path / "a.tdx")
-    b = simulate("paper-hover-hhc", revs=6, path=tmp_path / "b.tdx")
-    c = simulate("paper-hover-hhc", revs=6, seed=5, path=tmp_path / "c.tdx")
+    at = 1778581865000000000  # a fixed start_utc: else each file says when it was made
+    a = simulate("paper-hover-hhc", revs=6, path=tmp_path / "a.tdx", start_ns=at)
+    b = simulate("paper-hover-hhc", revs=6, path=tmp_path / "b.tdx", start_ns=at)
+    c = simulate("paper-hover-hhc", revs=6, seed=5, path=tmp_path / "c.tdx", start_ns=at)
     assert (tmp_path / "a.tdx").read_bytes() == (tmp_path / "b.tdx").read_bytes()
     assert (tmp_path / "a.tdx").read_bytes() != (tmp_path / "c.tdx").read_bytes()
     assert a.seed == b.seed != c.seed

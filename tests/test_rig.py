@@ -405,6 +405,28 @@ def test_record_settles_writes_and_fetches(tmp_path):
         == "TP0291-2.tdx"
 
 
+def test_recordings_are_stamped_with_the_rigs_wall_clock(tmp_path):
+    """start_utc is the rig's wall clock at the first recorded revolution (not the
+    scenario's), and the pulse times count from it, so recordings order by time."""
+    from hhcctl.formats.tedas import read_tdx
+
+    rig, clock, s = make(tmp_path=tmp_path)
+    wall = [1778581865123000000]  # 2026-05-12T10:31:05.123Z
+    rig._wall_clock = lambda: wall[0]
+    names = []
+    for k in (1, 2):
+        s.send(P.MsgType.RECORD, {"record_id": f"w{k}", "revs": 3, "test_point": "TP-W"})
+        rig.step(10)
+        names.append(s.send(P.MsgType.RECORD, {"record_id": f"w{k}", "revs": 3,
+                                               "test_point": "TP-W"})[1].payload["name"])
+        wall[0] += 61_000_000_000
+    first, second = (read_tdx(tmp_path / "export" / n) for n in names)
+    assert first.start_utc == "2026-05-12T10:31:05.123Z"
+    assert second.start_utc == "2026-05-12T10:32:06.123Z"
+    assert int(first.t_pulse_ns[0]) == 0 == int(second.t_pulse_ns[0])
+    assert np.all(np.diff(second.t_pulse_ns.astype(np.int64)) > 0)
+
+
 class NeverSettles(FakePlant):
     @property
     def settled(self):

@@ -65,6 +65,12 @@ CHECKPOINT_S = 300.0
 TRIM_EVERY = 256
 #: Seconds to wait for a scheduler given by address.
 CONNECT_TIMEOUT_S = 10
+#: Level of the libraries' loggers during a run: above CRITICAL, so that none of their
+#: records reaches stderr (the campaign reports every fault itself, in one line).
+QUIET_LEVEL = logging.CRITICAL + 10
+#: Loggers quieted during a run (with their children): Dask's, and those of the
+#: libraries its comms run on (tornado's and asyncio's "exception never retrieved").
+QUIET_LOGGERS = ("distributed", "dask", "tornado", "asyncio")
 
 
 @dataclass(frozen=True)
@@ -205,7 +211,7 @@ class CampaignResult:
 
 # -- the task ------------------------------------------------------------------------------
 def analyze_recording(index: int, path: str, display: str, options: CampaignOptions,
-                      known=frozenset()) -> RecordingOutcome:
+                      known=frozenset(), role: dict | None = None) -> RecordingOutcome:
     """Analyse one recording on a worker; never raises for a bad file.
 
     Parameters
@@ -219,6 +225,9 @@ def analyze_recording(index: int, path: str, display: str, options: CampaignOpti
     options : CampaignOptions
     known : set of str
         SHA-256 of recordings already in the table: such a file is skipped.
+    role : dict, optional
+        ``run``, ``phase``, ``phase_index`` when the recording belongs to a loop's work
+        folder (:func:`loop_roles`).
     """
     from hhcctl.atomic_files import file_sha256
     from hhcctl.input_files import require_regular_file
@@ -234,9 +243,10 @@ def analyze_recording(index: int, path: str, display: str, options: CampaignOpti
             return RecordingOutcome(index, display, sha, "skipped")
         res = analyze(path, **options.analyze_kwargs())
         res.file = display
-        rows = _table.recording_rows(res, file=display, sha256=sha)
+        rows = _table.recording_rows(res, file=display, sha256=sha, role=role)
         dt = time.perf_counter() - t0
-        facts = _table.recording_facts(res, file=display, sha256=sha, seconds=dt, worker=worker)
+        facts = _table.recording_facts(res, file=display, sha256=sha, seconds=dt,
+                                       worker=worker, role=role)
         return RecordingOutcome(index, display, sha, "ok", rows, facts, seconds=dt)
     except HhcctlError as exc:
         msg, code = _one_line(exc, display, path), exc.exit_code
@@ -246,8 +256,8 @@ def analyze_recording(index: int, path: str, display: str, options: CampaignOpti
         msg, code = f"{display}: internal error: {type(exc).__name__}: {_first_line(exc)}", 3
     dt = time.perf_counter() - t0
     return RecordingOutcome(index, display, sha, "failed", None, _table.failure_facts(
-        file=display, sha256=sha, error=msg, exit_code=code, seconds=dt, worker=worker),
-        error=msg, exit_code=code, seconds=dt)
+        file=display, sha256=sha, error=msg, exit_code=code, seconds=dt, worker=worker,
+        role=role), error=msg, exit_code=code, seconds=dt)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -279,6 +289,38 @@ def discover_recordings(paths) -> list[str]:
         else:
             found.add(os.path.normpath(str(p)))
     return sorted(found)
+
+
+def loop_roles(files) -> dict:
+    """``{file: {"run", "phase", "phase_index"}}`` of the recordings a loop's work folder
+    names (its journal's ``recording`` events; ``run`` is ``run.json``'s ``run_id``).
+
+    Read on the driver, once per work folder: a recording in ``WD/recordings/`` where
+    ``WD`` is a work folder. A work folder that cannot be read gives no roles (the
+    columns stay null); the recordings are analysed all the same.
+    """
+    from hhcctl.errors import HhcctlError
+    from hhcctl.reporting.workfolder import is_workfolder, read_workfolder
+
+    by_folder: dict = {}
+    for f in files:
+        wd = Path(f).parent.parent
+        if Path(f).parent.name == "recordings" and is_workfolder(wd):
+            by_folder.setdefault(wd, []).append(f)
+    roles = {}
+    for wd, members in by_folder.items():
+        try:
+            wf = read_workfolder(wd)
+        except (HhcctlError, OSError):
+            continue
+        run = wf.run.get("run_id")
+        named = {os.path.realpath(p.recording): p for p in wf.points if p.recording}
+        for f in members:
+            p = named.get(os.path.realpath(f))
+            if p is not None:
+                roles[f] = {"run": None if run is None else str(run), "phase": p.phase,
+                            "phase_index": int(p.index)}
+    return roles
 
 
 # -- the cluster ---------------------------------------------------------------------------
@@ -321,7 +363,7 @@ def _connect(scheduler: str | None, workers: int | None):
                                host="127.0.0.1", dashboard_address=None,
                                scheduler_kwargs={"dashboard": False,
                                                  "dashboard_address": "127.0.0.1:0"},
-                               silence_logs=logging.ERROR)
+                               silence_logs=QUIET_LEVEL)
     return Client(cluster), cluster, n
 
 
@@ -408,9 +450,12 @@ def run_campaign(paths, output, options: CampaignOptions | None = None, *,
     InputError
         No recordings, the extra is missing, the scheduler unreachable, resume options differ.
     Interrupted
-        SIGINT or SIGTERM: the finished recordings were published (``complete: false``).
+        SIGINT or SIGTERM: the finished recordings were published (``complete: false``);
+        a second one: stopped at once, the last checkpoint stays.
+    RefusedError
+        Another campaign is writing the same output pair; the scheduler was lost.
     FormatError
-        ``resume`` on a file that is not a campaign table.
+        ``resume`` on a file that is not a campaign table, or a damaged one (named).
     """
     options = options or CampaignOptions()
     _import_dask()
@@ -422,6 +467,19 @@ def run_campaign(paths, output, options: CampaignOptions | None = None, *,
     files = discover_recordings(paths)
     if not files:
         raise InputError("no recordings (.tdx, .mcap) in " + ", ".join(map(str, paths)))
+    with _table.table_lock(output):
+        try:
+            return _run_locked(files, output, options, scheduler, workers, resume,
+                               on_progress, row_group_rows, checkpoint_s)
+        except _Abort as exc:
+            raise Interrupted(f"stopped at once by a second {exc.args[0]}; the table holds "
+                              "what its last checkpoint held; run the same command with "
+                              "--resume to finish", str(output)) from None
+
+
+def _run_locked(files, output, options, scheduler, workers, resume, on_progress,
+                row_group_rows, checkpoint_s) -> CampaignResult:
+    """:func:`run_campaign` once the output pair is locked."""
     old = _open_previous(output, options) if resume else None
     t0 = time.perf_counter()
     with _quiet_dask(), _connected(scheduler, workers) as (client, n_workers):
@@ -466,15 +524,15 @@ def run_campaign(paths, output, options: CampaignOptions | None = None, *,
 
 @contextlib.contextmanager
 def _quiet_dask():
-    """distributed's loggers at CRITICAL for the run: a lost scheduler is reported as one
-    line by the campaign, not as the client's reconnection tracebacks on stderr."""
+    """Dask's (and its comms') loggers silent for the run: a lost scheduler is reported as
+    one line by the campaign, not as the client's reconnection tracebacks on stderr."""
     # dask's logging configuration gives some child loggers (distributed.client) a level
     # of their own, so the parent's level alone would not do
-    names = ["distributed"] + [n for n in logging.root.manager.loggerDict
-                               if n.startswith("distributed.")]
+    names = list(QUIET_LOGGERS) + [n for n in logging.root.manager.loggerDict
+                                   if n.startswith(tuple(f"{q}." for q in QUIET_LOGGERS))]
     levels = {n: logging.getLogger(n).level for n in names}
     for n in names:
-        logging.getLogger(n).setLevel(logging.CRITICAL)
+        logging.getLogger(n).setLevel(QUIET_LEVEL)
     try:
         yield
     finally:
@@ -490,6 +548,14 @@ class _ClusterLost(Exception):
     """The client lost its scheduler: the campaign cannot go on."""
 
 
+class _Abort(BaseException):
+    """A second SIGINT or SIGTERM: stop at once, keeping only the last checkpoint.
+
+    A BaseException, so that no ``except Exception`` on its way (Dask's included) takes it
+    for a failure of a recording.
+    """
+
+
 def _graceful_stop(state):
     """SIGINT / SIGTERM stop the campaign between two recordings; a second one at once.
 
@@ -501,7 +567,7 @@ def _graceful_stop(state):
 
     def handler(signum, frame):
         if state.stop_signal is not None:
-            raise KeyboardInterrupt
+            raise _Abort(signal.Signals(signum).name)
         state.stop_signal = signal.Signals(signum).name
         if state.waiting:
             raise _Stop(state.stop_signal)
@@ -597,6 +663,7 @@ def _ordered_outcomes(client, files, options, known, n_workers, state: _Run):
     """Yield each recording's outcome in submission (path) order as results arrive."""
     _, _, as_completed = _import_dask()
     token = secrets.token_hex(6)
+    roles = loop_roles(files)
     # a list of one: scatter would spread the set's elements one by one
     known_arg = client.scatter([known], broadcast=True, hash=False)[0] if known else frozenset()
     window = max(MIN_WINDOW, WINDOW_PER_WORKER * n_workers)
@@ -610,7 +677,8 @@ def _ordered_outcomes(client, files, options, known, n_workers, state: _Run):
         i = submitted
         path = files[i]
         ac.add(client.submit(analyze_recording, i, os.path.abspath(path), path, options,
-                             known_arg, key=f"hhcctl-campaign-{token}-{i}", pure=False))
+                             known_arg, roles.get(path), key=f"hhcctl-campaign-{token}-{i}",
+                             pure=False))
         submitted += 1
 
     while submitted < len(files) and submitted - next_out < window:
@@ -634,8 +702,8 @@ def _ordered_outcomes(client, files, options, known, n_workers, state: _Run):
             i = int(str(fut.key).rsplit("-", 1)[1])
             msg = f"{files[i]}: task failed on the cluster: {type(exc).__name__}: {_first_line(exc)}"
             out = RecordingOutcome(i, files[i], None, "failed", None, _table.failure_facts(
-                file=files[i], sha256=None, error=msg, exit_code=1, seconds=0.0, worker=""),
-                error=msg, exit_code=1)
+                file=files[i], sha256=None, error=msg, exit_code=1, seconds=0.0, worker="",
+                role=roles.get(files[i])), error=msg, exit_code=1)
         fut.release()
         if out.index < next_out or out.index in buffer:
             continue  # a result seen twice is written once

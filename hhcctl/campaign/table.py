@@ -14,6 +14,11 @@ Both carry a JSON document under the metadata key ``hhcctl.campaign`` with the s
 name, its version, the analysis options and a run token; the two files of one run share
 the token, so a reader refuses a pair that does not belong together.
 
+Each file detects its own damage: its pages carry CRC-32 checksums (verified on every
+read), and its state metadata holds its row count and the SHA-256 of everything before
+its footer (the magic, every page header and page), checked by :func:`open_campaign`
+before a table is trusted. A file that fails either is refused with one line naming it.
+
 Values are taken from :meth:`AnalysisResult.to_json` (the ``analyze --json`` document)
 and nothing else, so a row is the JSON entry by construction. pyarrow's
 ``ParquetWriter`` writes the row groups; this module only buffers whole recordings up to
@@ -24,9 +29,13 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import fcntl
 import fnmatch
+import hashlib
+import io
 import json
 import os
+import struct
 import secrets
 import time
 from dataclasses import dataclass
@@ -37,7 +46,7 @@ import numpy as np
 from hhcctl import __version__
 from hhcctl.atomic_files import commit, temp_path_for
 from hhcctl.controls import HHC_KEYS, HHC_ORDERS
-from hhcctl.errors import FormatError, InputError
+from hhcctl.errors import FormatError, InputError, RefusedError
 from hhcctl.input_files import require_regular_file
 
 try:  # the `campaign` extra
@@ -48,17 +57,20 @@ except ImportError:  # pragma: no cover - exercised only without the extra
     pa = pc = pq = None
 
 __all__ = ["SCHEMA_VERSION", "METADATA_KEY", "rows_schema", "facts_schema",
-           "facts_path_for", "recording_rows", "recording_facts", "failure_facts",
-           "CampaignWriter", "CampaignTable", "open_campaign", "identification_points",
+           "facts_path_for", "lock_path_for", "table_lock", "recording_rows", "recording_facts", "failure_facts",
+           "CampaignWriter", "CampaignTable", "open_campaign", "verify_file",
+           "identification_points",
            "require_pyarrow"]
 
 #: Version of the two tables' schema; bumped on any change of a column's name or meaning.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: Parquet key-value metadata key holding the JSON description of the table.
 METADATA_KEY = b"hhcctl.campaign"
 #: Parquet file key-value metadata key of the table's state, JSON ``{"complete": bool,
-#: "recordings": int, "rows": int}``: ``complete`` is false for a checkpoint or a run that
-#: stopped early (``--resume`` finishes it). Absent in tables written before it existed.
+#: "recordings": int, "rows": int, "data_bytes": int, "data_sha256": str}``: ``complete``
+#: is false for a checkpoint or a run that stopped early (``--resume`` finishes it);
+#: ``rows`` counts this file's rows; ``data_sha256`` is the SHA-256 of its first
+#: ``data_bytes`` bytes, everything before the footer.
 STATE_KEY = "hhcctl.campaign.state"
 #: Rows buffered before a row group is written (bounds the driver's memory).
 ROW_GROUP_ROWS = 32768
@@ -75,12 +87,30 @@ def require_pyarrow() -> None:
         raise InputError(_INSTALL)
 
 
+#: Blade offset columns of the tables (``offset_1_deg`` ..): a recording with more blades
+#: fails as a recording, named.
+MAX_BLADES = 8
+#: The type of ``start_utc``: nanoseconds, UTC (the recording's header, ISO 8601).
+TIMESTAMP = "timestamp[ns, tz=UTC]"
+
+
 def _control_fields():
-    hhc = [pa.field(f"hhc_{n}{p}_deg", pa.float64()) for n in HHC_ORDERS for p in "cs"]
-    return [pa.field("theta0_deg", pa.float64()), pa.field("theta1c_deg", pa.float64()),
-            pa.field("theta1s_deg", pa.float64()),
-            pa.field("offsets_deg", pa.list_(pa.float64())), *hhc,
+    """The header controls as typed columns (both tables)."""
+    f64 = pa.float64()
+    hhc = [pa.field(f"hhc_{n}{p}_deg", f64) for n in HHC_ORDERS for p in "cs"]
+    offsets = [pa.field(f"offset_{b}_deg", f64) for b in range(1, MAX_BLADES + 1)]
+    return [pa.field("theta0_deg", f64), pa.field("theta1c_deg", f64),
+            pa.field("theta1s_deg", f64), pa.field("blades", pa.int32()), *offsets, *hhc,
             pa.field("thrust_compensation", pa.bool_())]
+
+
+def _identity_fields():
+    """Who a recording is: file, content, header identity, its place in a loop run."""
+    s = pa.string()
+    return [pa.field("file", s), pa.field("sha256", s), pa.field("test_point", s),
+            pa.field("start_utc", pa.timestamp("ns", tz="UTC")),
+            pa.field("first_t_pulse_ns", pa.int64()),
+            pa.field("run", s), pa.field("phase", s), pa.field("phase_index", pa.int32())]
 
 
 def rows_schema() -> "pa.Schema":
@@ -88,13 +118,13 @@ def rows_schema() -> "pa.Schema":
     require_pyarrow()
     f64, i32, s = pa.float64(), pa.int32(), pa.string()
     return pa.schema([
-        ("file", s), ("sha256", s), ("test_point", s), ("start_utc", s),
-        ("first_t_pulse_ns", pa.int64()),
+        *_identity_fields(),
         ("signal", s), ("unit", s), ("n", i32),
-        ("c", f64), ("s", f64), ("amp", f64), ("std_c", f64), ("std_s", f64),
-        ("se_c", f64), ("se_s", f64), ("count", i32),
+        ("c", f64), ("s", f64), ("amp", f64), ("phase_deg", f64),
+        ("std_c", f64), ("std_s", f64), ("se_c", f64), ("se_s", f64),
+        ("se_amp", f64), ("se_phase_deg", f64), ("count", i32),
         ("steady", pa.bool_()), ("drift", f64), ("drift_z", f64),
-        ("recording_steady", pa.bool_()),
+        ("recording_steady", pa.bool_()), ("settled", pa.bool_()), ("transient_kept", i32),
         ("revolutions_total", i32), ("revolutions_used", i32),
         ("revolutions_excluded", i32), ("revolutions_settling", i32),
         ("rotor_hz", f64),
@@ -108,15 +138,17 @@ def facts_schema() -> "pa.Schema":
     f64, i32, s = pa.float64(), pa.int32(), pa.string()
     return pa.schema([
         ("file", s), ("sha256", s), ("status", s), ("error", s), ("exit_code", i32),
-        ("test_point", s), ("start_utc", s), ("first_t_pulse_ns", pa.int64()),
+        *_identity_fields()[2:], ("start_utc_header", s),
         ("revolutions_total", i32), ("revolutions_used", i32),
         ("revolutions_excluded", i32), ("revolutions_settling", i32),
-        ("excluded_by", s), ("rotor_hz", f64), ("steady", pa.bool_()),
+        ("excluded_by", pa.map_(s, i32)), ("rotor_hz", f64), ("steady", pa.bool_()),
+        ("settled", pa.bool_()), ("transient_kept", i32),
         ("unsteady", pa.list_(s)),
         ("damaged_blocks", i32), ("lost_bytes", pa.int64()), ("truncated", pa.bool_()),
-        ("gaps", i32), ("flagged_revolutions", i32), ("damage", s),
+        ("gaps", i32), ("flagged_revolutions", i32),
         ("interference_count", i32), ("interference", s),
-        ("controls", s), ("channels", s), ("units", s),
+        *_control_fields(),
+        ("channels", s), ("units", pa.map_(s, s)),
         ("seconds", f64), ("worker", s),
     ])
 
@@ -128,41 +160,193 @@ def facts_path_for(path) -> Path:
     return p.with_name(f"{stem}.recordings.parquet")
 
 
+def lock_path_for(path) -> Path:
+    """The lock file of a campaign's output pair: ``x.parquet`` -> ``.x.parquet.lock``."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.lock")
+
+
+@contextlib.contextmanager
+def table_lock(path):
+    """Hold the output pair of ``path`` for one process (an exclusive ``flock``).
+
+    A second campaign on the same ``-o`` is refused at once instead of racing the first
+    to the rename (last writer wins). The lock file holds the owner's pid and is removed
+    when the block ends; a lock left by a killed process is free again (the kernel drops
+    its ``flock``).
+
+    Raises
+    ------
+    RefusedError
+        Another process holds the lock (its pid named).
+    """
+    lpath = lock_path_for(path)
+    while True:
+        fd = os.open(lpath, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = 0
+            with contextlib.suppress(OSError, ValueError):
+                holder = int(os.pread(fd, 32, 0).decode().strip() or 0)
+            os.close(fd)
+            who = f" (pid {holder})" if holder else ""
+            raise RefusedError(f"another campaign{who} is writing this table; wait for it "
+                               "to finish or choose another -o", str(path)) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        # The file may have been removed (and made anew) by its last owner between our
+        # open and our flock: then our lock is on a file nobody else sees, try again.
+        try:
+            same = os.stat(lpath).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(lpath)          # while still held: nobody can be inside after us
+        os.close(fd)
+
+
 # -- rows and facts of one recording ---------------------------------------------------
 def _num(controls: dict, key: str):
     v = controls.get(key) if isinstance(controls, dict) else None
     try:
-        return None if v is None else float(v)
+        return None if v is None or isinstance(v, bool) else float(v)
     except (TypeError, ValueError):
         return None
 
 
-def _control_columns(controls) -> dict:
-    """The header ``controls`` as flat columns (missing or malformed entries are null)."""
+def _control_columns(controls, file: str) -> dict:
+    """The header ``controls`` as typed columns (missing or malformed entries are null).
+
+    Raises
+    ------
+    InputError
+        More blade offsets than the tables have columns for.
+    """
     controls = controls if isinstance(controls, dict) else {}
     out = {k: _num(controls, k) for k in ("theta0_deg", "theta1c_deg", "theta1s_deg")}
-    try:
-        out["offsets_deg"] = [float(v) for v in controls.get("offsets_deg")]
-    except (TypeError, ValueError):
-        out["offsets_deg"] = None
+    offsets = controls.get("offsets_deg")
+    offsets = list(offsets) if isinstance(offsets, (list, tuple)) else []
+    if len(offsets) > MAX_BLADES:
+        raise InputError(f"{len(offsets)} blade offsets: the campaign table has columns for "
+                         f"at most {MAX_BLADES} blades", file)
+    out["blades"] = len(offsets) if offsets else None
+    for b in range(1, MAX_BLADES + 1):
+        out[f"offset_{b}_deg"] = _num({"v": offsets[b - 1]}, "v") if b <= len(offsets) else None
     hhc = controls.get("hhc_deg") if isinstance(controls.get("hhc_deg"), dict) else {}
     for n, key in zip(HHC_ORDERS, HHC_KEYS):
         pair = hhc.get(key)
         for j, p in enumerate("cs"):
             try:
-                out[f"hhc_{n}{p}_deg"] = float(pair[j])
-            except (TypeError, ValueError, IndexError, KeyError):
+                out[f"hhc_{n}{p}_deg"] = _num({"v": pair[j]}, "v")
+            except (TypeError, IndexError, KeyError):
                 out[f"hhc_{n}{p}_deg"] = None
     tc = controls.get("thrust_compensation")
-    out["thrust_compensation"] = None if tc is None else bool(tc)
+    out["thrust_compensation"] = tc if isinstance(tc, bool) else None
     return out
+
+
+def controls_from_columns(row: dict) -> dict:
+    """The header ``controls`` back from a row's typed columns (null entries left out)."""
+    out = {k: row[k] for k in ("theta0_deg", "theta1c_deg", "theta1s_deg")
+           if row.get(k) is not None}
+    if row.get("blades"):
+        out["offsets_deg"] = [row[f"offset_{b}_deg"] for b in range(1, int(row["blades"]) + 1)]
+    hhc = {key: [row[f"hhc_{n}c_deg"], row[f"hhc_{n}s_deg"]] for n, key in zip(HHC_ORDERS, HHC_KEYS)
+           if row.get(f"hhc_{n}c_deg") is not None and row.get(f"hhc_{n}s_deg") is not None}
+    if hhc:
+        out["hhc_deg"] = hhc
+    if row.get("thrust_compensation") is not None:
+        out["thrust_compensation"] = bool(row["thrust_compensation"])
+    return out
+
+
+def utc_ns(text) -> int | None:
+    """An ISO 8601 time (``start_utc``) as integer nanoseconds since 1970 UTC; None when
+    it is not one (the column is then null).
+
+    ``Z`` and ``+00:00`` keep all nine digits of a nanosecond time; another offset is
+    converted at microsecond precision; a time without an offset is taken as UTC
+    (conventions.md: wall-clock times are UTC).
+    """
+    if not isinstance(text, str):
+        return None
+    t = text.strip()
+    for suffix in ("Z", "z", "+00:00"):
+        if t.endswith(suffix):
+            t = t[:-len(suffix)]
+            break
+    else:
+        if len(t) > 6 and t[-6] in "+-" and t[-3] == ":":
+            try:
+                d = _dt.datetime.fromisoformat(t)
+            except ValueError:
+                return None
+            epoch = _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
+            return (d - epoch) // _dt.timedelta(microseconds=1) * 1000
+    try:
+        return int(np.datetime64(t, "ns").astype(np.int64))
+    except ValueError:
+        return None
+
+
+#: Where a recording sits in a loop run (``run``, ``phase``, ``phase_index``): null outside one.
+NO_ROLE = {"run": None, "phase": None, "phase_index": None}
+
+
+def _identity(doc: dict, result, file: str, sha256: str, role: dict | None) -> dict:
+    role = {**NO_ROLE, **(role or {})}
+    return {"file": file, "sha256": sha256, "test_point": doc["test_point"],
+            "start_utc": utc_ns(doc["start_utc"]),
+            "first_t_pulse_ns": int(result.first_t_pulse_ns), **role}
 
 
 def _settling(doc: dict) -> int:
     return int(doc["revolutions"].get("settling", 0) or 0)
 
 
-def recording_rows(result, *, file: str, sha256: str) -> "pa.Table":
+def _polar(h: dict, n: int) -> dict:
+    """Amplitude's standard error, phase and its standard error of one (signal, n).
+
+    Phase as the n/rev component ``A cos(n psi - phase)``: ``atan2(s, c)`` in degrees
+    0..360 (null for n = 0). The standard errors by first-order propagation of ``se_c``
+    and ``se_s`` (taken as independent); null where the amplitude is zero. Values the
+    analysis result carries itself are used as they are.
+    """
+    c, s, se_c, se_s = h["c"], h["s"], h["se_c"], h["se_s"]
+    amp = float(np.hypot(c, s))
+    if n == 0:
+        phase = se_phase = None
+        se_amp = se_c
+    elif amp > 0:
+        phase = float(np.degrees(np.arctan2(s, c)) % 360.0)
+        se_amp = float(np.hypot(c * se_c, s * se_s) / amp)
+        se_phase = float(np.degrees(np.hypot(s * se_c, c * se_s) / amp ** 2))
+    else:
+        phase = se_amp = se_phase = None
+    return {"phase_deg": h.get("phase_deg", phase), "se_amp": h.get("se_amp", se_amp),
+            "se_phase_deg": h.get("se_phase_deg", se_phase)}
+
+
+def _verdict(doc: dict) -> dict:
+    rev = doc["revolutions"]
+    return {"settled": bool(doc.get("settled", True)),
+            "transient_kept": int(rev.get("transient_kept", 0) or 0),
+            "revolutions_total": int(rev["total"]), "revolutions_used": int(rev["used"]),
+            "revolutions_excluded": int(rev["excluded"]), "revolutions_settling": _settling(doc),
+            "rotor_hz": float(doc["rotor_hz"])}
+
+
+def recording_rows(result, *, file: str, sha256: str, role: dict | None = None) -> "pa.Table":
     """The rows of one analysed recording, in signal then harmonic order.
 
     Parameters
@@ -172,6 +356,8 @@ def recording_rows(result, *, file: str, sha256: str) -> "pa.Table":
         The ``file`` column (the path as the campaign was given it).
     sha256 : str
         Hex SHA-256 of the file's content.
+    role : dict, optional
+        ``run``, ``phase``, ``phase_index`` of a recording in a loop's work folder.
 
     Returns
     -------
@@ -179,54 +365,51 @@ def recording_rows(result, *, file: str, sha256: str) -> "pa.Table":
         ``len(signals) * len(harmonics)`` rows of :func:`rows_schema`.
     """
     doc = result.to_json()
-    rev = doc["revolutions"]
     common = {
-        "file": file, "sha256": sha256, "test_point": doc["test_point"],
-        "start_utc": str(doc["start_utc"]), "first_t_pulse_ns": int(result.first_t_pulse_ns),
-        "recording_steady": bool(doc["steady"]),
-        "revolutions_total": int(rev["total"]), "revolutions_used": int(rev["used"]),
-        "revolutions_excluded": int(rev["excluded"]), "revolutions_settling": _settling(doc),
-        "rotor_hz": float(doc["rotor_hz"]),
-        **_control_columns(doc["controls"]),
+        **_identity(doc, result, file, sha256, role),
+        "recording_steady": bool(doc["steady"]), **_verdict(doc),
+        **_control_columns(doc["controls"], file),
     }
     rows = []
     for sig, by_n in doc["harmonics"].items():
         for n, h in by_n.items():
             rows.append({**common, "signal": sig, "unit": doc["units"].get(sig, ""),
-                         "n": int(n), **{k: h[k] for k in (
+                         "n": int(n), **_polar(h, int(n)), **{k: h[k] for k in (
                              "c", "s", "amp", "std_c", "std_s", "se_c", "se_s", "count",
                              "steady", "drift", "drift_z")}})
     return pa.Table.from_pylist(rows, schema=rows_schema())
 
 
-def recording_facts(result, *, file: str, sha256: str, seconds: float, worker: str) -> dict:
+def recording_facts(result, *, file: str, sha256: str, seconds: float, worker: str,
+                    role: dict | None = None) -> dict:
     """The per-recording facts of an analysed recording (one row of :func:`facts_schema`)."""
     doc = result.to_json()
     rev = doc["revolutions"]
     dmg = doc.get("damage") or {}
     return {
-        "file": file, "sha256": sha256, "status": "ok", "error": None, "exit_code": 0,
-        "test_point": doc["test_point"], "start_utc": str(doc["start_utc"]),
-        "first_t_pulse_ns": int(result.first_t_pulse_ns),
-        "revolutions_total": int(rev["total"]), "revolutions_used": int(rev["used"]),
-        "revolutions_excluded": int(rev["excluded"]), "revolutions_settling": _settling(doc),
-        "excluded_by": json.dumps(rev["excluded_by"]), "rotor_hz": float(doc["rotor_hz"]),
+        **_identity(doc, result, file, sha256, role),
+        "start_utc_header": doc["start_utc"] if isinstance(doc["start_utc"], str) else None,
+        "status": "ok", "error": None, "exit_code": 0, **_verdict(doc),
+        "excluded_by": {str(k): int(v) for k, v in rev["excluded_by"].items()},
         "steady": bool(doc["steady"]), "unsteady": list(doc["unsteady"]),
         "damaged_blocks": int(dmg.get("damaged_blocks", 0)),
         "lost_bytes": int(dmg.get("lost_bytes", 0)), "truncated": bool(dmg.get("truncated", False)),
         "gaps": int(dmg.get("gaps", 0)), "flagged_revolutions": int(dmg.get("flagged_revolutions", 0)),
-        "damage": json.dumps(dmg), "interference_count": len(doc["interference"]),
+        "interference_count": len(doc["interference"]),
         "interference": json.dumps(doc["interference"]),
-        "controls": json.dumps(doc["controls"]), "channels": json.dumps(doc["channels"]),
-        "units": json.dumps(doc["units"]), "seconds": float(seconds), "worker": worker,
+        **_control_columns(doc["controls"], file),
+        "channels": json.dumps(doc["channels"]),
+        "units": {str(k): str(v) for k, v in doc["units"].items()},
+        "seconds": float(seconds), "worker": worker,
     }
 
 
 def failure_facts(*, file: str, sha256: str | None, error: str, exit_code: int,
-                  seconds: float, worker: str) -> dict:
+                  seconds: float, worker: str, role: dict | None = None) -> dict:
     """The facts row of a recording that could not be analysed."""
     return {"file": file, "sha256": sha256, "status": "failed", "error": error,
-            "exit_code": int(exit_code), "seconds": float(seconds), "worker": worker}
+            "exit_code": int(exit_code), "seconds": float(seconds), "worker": worker,
+            **{**NO_ROLE, **(role or {})}}
 
 
 # -- writing -----------------------------------------------------------------------------
@@ -236,6 +419,117 @@ def _metadata(kind: str, options: dict, token: str) -> dict:
            "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
            .replace("+00:00", "Z")}
     return {METADATA_KEY: json.dumps(doc).encode()}
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class _HashingSink(io.RawIOBase):
+    """A file that hashes what is written to it (the content hash of a table's pages)."""
+
+    def __init__(self, path):
+        super().__init__()
+        self._fh = open(path, "wb")
+        self._sha = hashlib.sha256()
+        self.size = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        data = memoryview(data)
+        self._sha.update(data)
+        self.size += data.nbytes
+        return self._fh.write(data)
+
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+        super().close()
+
+    def hexdigest(self) -> str:
+        return self._sha.hexdigest()
+
+
+#: The footer hash as the state is first written, replaced in place once it is known.
+_UNSEALED = "0" * 64
+#: What precedes the footer hash in the footer's bytes (the state's JSON text, as stored).
+_FOOTER_MARK = b'"footer_sha256": "'
+
+
+def _footer(path) -> tuple[int, bytes, bytes] | None:
+    """(offset, footer, trailer) of a Parquet file's footer, read as bytes; None when its
+    trailer cannot be one."""
+    size = os.path.getsize(path)
+    if size < 12:
+        return None
+    with open(path, "rb") as fh:
+        fh.seek(size - 8)
+        trailer = fh.read(8)
+        n = struct.unpack("<I", trailer[:4])[0]
+        if trailer[4:] != b"PAR1" or n > size - 12:
+            return None
+        fh.seek(size - 8 - n)
+        return size - 8 - n, fh.read(n), trailer
+
+
+def _footer_digest(footer: bytes, at: int, trailer: bytes) -> str:
+    """SHA-256 of footer and trailer with the 64 hex digits at ``at`` taken as zeros."""
+    return _sha256(footer[:at] + _UNSEALED.encode() + footer[at + 64:] + trailer)
+
+
+def _seal_footer(path) -> None:
+    """Write the hash of a just-closed file's footer into the footer, in place.
+
+    The footer describes where the pages are and how to decode them, which neither the
+    pages' checksums nor the content hash cover; it is checked byte for byte
+    (:func:`_check_footer`) before pyarrow decodes it (a damaged footer can abort the
+    process inside the Parquet library). The hash takes the place of the 64 zeros the
+    state was written with, so the footer's length and structure do not change.
+    """
+    off, footer, trailer = _footer(path)
+    at = footer.rindex(_FOOTER_MARK) + len(_FOOTER_MARK)
+    if footer[at:at + 64] != _UNSEALED.encode():
+        raise RuntimeError(f"{path}: no footer hash placeholder")
+    with open(path, "rb+") as fh:
+        fh.seek(off + at)
+        fh.write(_footer_digest(footer, at, trailer).encode())
+
+
+def _check_footer(path) -> None:
+    """Refuse a campaign file whose footer is not the one its writer sealed."""
+    got = _footer(path)
+    if got is None:
+        raise FormatError("not a Parquet file, or a damaged one (no footer at its end)",
+                          str(path), "campaign_damaged")
+    _, footer, trailer = got
+    at = footer.rfind(_FOOTER_MARK)
+    if at < 0:
+        raise FormatError(f"not an hhcctl campaign table of schema version {SCHEMA_VERSION}, "
+                          "or a damaged one (its footer carries no hash)", str(path),
+                          "campaign_damaged")
+    at += len(_FOOTER_MARK)
+    if footer[at:at + 64] != _footer_digest(footer, at, trailer).encode():
+        raise FormatError("damaged campaign table (its footer does not match its hash)",
+                          str(path), "campaign_damaged")
+
+
+def _data_bytes(path) -> int:
+    """Bytes before a Parquet file's footer (its trailer: footer length, ``PAR1``)."""
+    size = os.path.getsize(path)
+    if size < 12:
+        return -1
+    with open(path, "rb") as fh:
+        fh.seek(size - 8)
+        trailer = fh.read(8)
+    if trailer[4:] != b"PAR1":
+        return -1
+    return size - 8 - struct.unpack("<I", trailer[:4])[0]
 
 
 class CampaignWriter:
@@ -290,11 +584,16 @@ class CampaignWriter:
     def _open(self) -> None:
         self._tmp_rows = temp_path_for(self.path)
         self._tmp_facts = temp_path_for(self.facts_path)
-        self._rw = pq.ParquetWriter(self._tmp_rows, rows_schema().with_metadata(
-            _metadata("rows", self.options, self._token)))
-        self._fw = pq.ParquetWriter(self._tmp_facts, facts_schema().with_metadata(
-            _metadata("recordings", self.options, self._token)))
+        self._rw = self._fw = None
+        self._sinks = (_HashingSink(self._tmp_rows), _HashingSink(self._tmp_facts))
         self._open_files = True
+        meta = (_metadata("rows", self.options, self._token),
+                _metadata("recordings", self.options, self._token))
+        self._descriptions = tuple(_sha256(m[METADATA_KEY]) for m in meta)
+        self._rw = pq.ParquetWriter(self._sinks[0], rows_schema().with_metadata(meta[0]),
+                                    write_page_checksum=True)
+        self._fw = pq.ParquetWriter(self._sinks[1], facts_schema().with_metadata(meta[1]),
+                                    write_page_checksum=True)
 
     def write(self, rows, facts: dict) -> None:
         """Add one recording: its rows (``pyarrow.Table`` or None when it failed) and facts."""
@@ -349,9 +648,10 @@ class CampaignWriter:
             # flushed) go back into the buffers, so checkpoints leave no small row groups.
             full, self._groups = self._full, [0, 0]
             for k, (src, writer) in enumerate(((self.path, self._rw), (self.facts_path, self._fw))):
-                pf = pq.ParquetFile(src)
+                pf = _parquet_file(src)
                 for i in range(pf.num_row_groups):
-                    t = pf.read_row_group(i)
+                    with _damage_named(src):
+                        t = pf.read_row_group(i)
                     if i < full[k]:
                         writer.write_table(t, row_group_size=max(t.num_rows, 1))
                         self._groups[k] += 1
@@ -379,12 +679,21 @@ class CampaignWriter:
             self._full = tuple(self._groups)
             self._flush_rows()
             self._flush_facts()
-            state = {STATE_KEY: json.dumps({"complete": bool(complete),
-                                            "recordings": self.recordings_written,
-                                            "rows": self.rows_written})}
-            for w in (self._rw, self._fw):
-                w.add_key_value_metadata(state)
+            # Every page is in the sinks once its row group is written: what is hashed
+            # now is the file up to its footer (checked after the close below).
+            counts = (self.rows_written, self.recordings_written)
+            for w, sink, rows, desc in zip((self._rw, self._fw), self._sinks, counts,
+                                           self._descriptions):
+                w.add_key_value_metadata({STATE_KEY: json.dumps({
+                    "complete": bool(complete), "recordings": self.recordings_written,
+                    "rows": rows, "data_bytes": sink.size, "data_sha256": sink.hexdigest(),
+                    "description_sha256": desc, "footer_sha256": _UNSEALED})})
+            sizes = [sink.size for sink in self._sinks]
             self._close_writers()
+            for tmp, size in zip((self._tmp_rows, self._tmp_facts), sizes):
+                if _data_bytes(tmp) != size:
+                    raise RuntimeError(f"{tmp}: pages were written after the content hash")
+                _seal_footer(tmp)
             for tmp in (self._tmp_rows, self._tmp_facts):
                 with open(tmp, "rb+") as fh:
                     os.fsync(fh.fileno())
@@ -399,9 +708,12 @@ class CampaignWriter:
         if self._open_files:
             self._open_files = False
             try:
-                self._rw.close()
+                for w in (self._rw, self._fw):
+                    if w is not None:
+                        w.close()
             finally:
-                self._fw.close()
+                for sink in self._sinks:
+                    sink.close()
 
     def _discard(self) -> None:
         with contextlib.suppress(Exception):
@@ -421,17 +733,54 @@ class CampaignWriter:
 
 
 # -- reading -----------------------------------------------------------------------------
-def _read_meta(path: Path, kind: str) -> dict:
-    os.close(require_regular_file(path, f"campaign {kind} table"))  # never a FIFO's read
+#: What pyarrow raises for a damaged Parquet file (a bad checksum, a thrift footer that
+#: cannot be decoded, a page that does not decompress, ...).
+_PARQUET_ERRORS = (OSError, ValueError, EOFError) + ((pa.ArrowException,) if pa else ())
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+@contextlib.contextmanager
+def _damage_named(path):
+    """pyarrow's errors on reading a campaign file as one :class:`FormatError` naming it."""
     try:
-        schema = pq.read_schema(path)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise FormatError(f"not a Parquet file ({str(exc).splitlines()[0]})", str(path),
+        yield
+    except _PARQUET_ERRORS as exc:
+        raise FormatError(f"damaged campaign table ({_first_line(exc)})", str(path),
+                          "campaign_damaged") from None
+
+
+def _parquet_file(path) -> "pq.ParquetFile":
+    """A campaign file opened with its page checksums verified on every read."""
+    with _damage_named(path):
+        return pq.ParquetFile(path, page_checksum_verification=True)
+
+
+def _read_table(path, columns=None, filters=None) -> "pa.Table":
+    with _damage_named(path):
+        return pq.read_table(path, columns=columns, filters=filters,
+                             page_checksum_verification=True)
+
+
+def _read_meta(path: Path, kind: str) -> dict:
+    """The ``hhcctl.campaign`` description of a file whose footer is checked first."""
+    os.close(require_regular_file(path, f"campaign {kind} table"))  # never a FIFO's read
+    _read_parquet_magic(path)
+    _check_footer(path)
+    try:
+        meta = pq.ParquetFile(path).metadata
+    except _PARQUET_ERRORS as exc:
+        raise FormatError(f"not a Parquet file ({_first_line(exc)})", str(path),
                           "parquet") from None
-    raw = (schema.metadata or {}).get(METADATA_KEY)
+    raw = (meta.metadata or {}).get(METADATA_KEY)
     try:
         doc = json.loads(raw)
         assert doc["schema"] == f"hhcctl.campaign.{kind}"
+        assert isinstance(doc["options"], dict) and isinstance(doc["run"], str)
+        doc["description_sha256"] = _sha256(raw)
     except Exception:  # noqa: BLE001 - any malformed description is the same fault
         raise FormatError(f"not an hhcctl campaign {kind} table (no {METADATA_KEY.decode()} "
                           "metadata)", str(path), "campaign_metadata") from None
@@ -439,6 +788,100 @@ def _read_meta(path: Path, kind: str) -> dict:
         raise FormatError(f"campaign schema version {doc.get('version')} is not the "
                           f"supported {SCHEMA_VERSION}", str(path), "campaign_version")
     return doc
+
+
+def _read_parquet_magic(path: Path) -> None:
+    """Refuse a file that is no Parquet file at all (before its footer is looked for)."""
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    if head != b"PAR1" or os.path.getsize(path) < 12:
+        raise FormatError("not a Parquet file (no PAR1 magic)", str(path), "parquet")
+
+
+def _file_state(pf: "pq.ParquetFile", path) -> dict:
+    """A file's state metadata, checked for shape (a damaged one is refused)."""
+    raw = (pf.metadata.metadata or {}).get(STATE_KEY.encode())
+    try:
+        doc = json.loads(raw)
+        state = {"complete": doc["complete"], "recordings": doc["recordings"],
+                 "rows": doc["rows"], "data_bytes": doc["data_bytes"],
+                 "data_sha256": doc["data_sha256"],
+                 "description_sha256": doc["description_sha256"]}
+        assert isinstance(state["complete"], bool) and isinstance(state["data_sha256"], str)
+        assert all(isinstance(state[k], int) and not isinstance(state[k], bool)
+                   for k in ("recordings", "rows", "data_bytes"))
+    except Exception:  # noqa: BLE001 - absent or malformed: the same damage
+        raise FormatError(f"damaged campaign table (its {STATE_KEY} metadata is missing or "
+                          "malformed)", str(path), "campaign_damaged") from None
+    return state
+
+
+def _damaged_row_groups(pf: "pq.ParquetFile") -> list[int]:
+    bad = []
+    for i in range(pf.num_row_groups):
+        try:
+            pf.read_row_group(i)
+        except _PARQUET_ERRORS:
+            bad.append(i)
+    return bad
+
+
+def verify_file(path, kind: str) -> dict:
+    """Check one campaign file against its own metadata; its state.
+
+    The file's schema must be this version's, its row count and the SHA-256 of its bytes
+    before the footer those of its state metadata, and (read again when they are not)
+    every page must pass its checksum.
+
+    Parameters
+    ----------
+    path : str or Path
+    kind : {"rows", "recordings"}
+
+    Returns
+    -------
+    dict
+        The state (``complete``, ``recordings``, ``rows``, ``data_bytes``, ``data_sha256``).
+
+    Raises
+    ------
+    FormatError
+        One line naming the file and what is damaged.
+    """
+    path = Path(path)
+    description = _read_meta(path, kind)
+    pf = _parquet_file(path)
+    state = _file_state(pf, path)
+    if description["description_sha256"] != state["description_sha256"]:
+        raise FormatError(f"damaged campaign table (its {METADATA_KEY.decode()} metadata does "
+                          "not match its hash)", str(path), "campaign_damaged")
+    expected = rows_schema() if kind == "rows" else facts_schema()
+    with _damage_named(path):
+        schema = pf.schema_arrow
+    if not schema.remove_metadata().equals(expected):
+        raise FormatError("damaged campaign table (its columns are not those of schema "
+                          f"version {SCHEMA_VERSION})", str(path), "campaign_damaged")
+    if pf.metadata.num_rows != state["rows"]:
+        raise FormatError(f"damaged campaign table ({pf.metadata.num_rows} rows, its "
+                          f"metadata says {state['rows']})", str(path), "campaign_damaged")
+    n = state["data_bytes"]
+    sha = hashlib.sha256()
+    with open(path, "rb") as fh:
+        left = n if n == _data_bytes(path) else -1
+        while left > 0:
+            block = fh.read(min(left, 1 << 20))
+            if not block:
+                break
+            sha.update(block)
+            left -= len(block)
+    if left != 0 or sha.hexdigest() != state["data_sha256"]:
+        bad = _damaged_row_groups(pf)
+        where = ("outside the pages' checksums" if not bad else
+                 f"row group {bad[0]} fails its page checksums" if len(bad) == 1 else
+                 f"row groups {', '.join(map(str, bad))} fail their page checksums")
+        raise FormatError(f"damaged campaign table (its content does not match the hash in "
+                          f"its metadata: {where})", str(path), "campaign_damaged")
+    return state
 
 
 @dataclass
@@ -455,18 +898,12 @@ class CampaignTable:
 
     @property
     def state(self) -> dict:
-        """``{"complete", "recordings", "rows"}`` of the facts table (the index).
-
-        ``complete`` is False for a checkpoint or a run that stopped early; a table
-        written before the state existed counts as complete.
-        """
-        raw = (pq.ParquetFile(self.facts_path).metadata.metadata or {}).get(STATE_KEY.encode())
-        try:
-            doc = json.loads(raw)
-            return {"complete": bool(doc["complete"]), "recordings": int(doc["recordings"]),
-                    "rows": int(doc["rows"])}
-        except Exception:  # noqa: BLE001 - absent or malformed: the table predates it
-            return {"complete": True, "recordings": None, "rows": None}
+        """``{"complete", "recordings", "rows"}`` of the facts table (the index; ``rows``
+        counts the rows of ``campaign.parquet``); ``complete`` is False for a checkpoint or
+        a run that stopped early."""
+        st = _file_state(_parquet_file(self.facts_path), self.facts_path)
+        rows = _file_state(_parquet_file(self.path), self.path)["rows"]
+        return {"complete": st["complete"], "recordings": st["recordings"], "rows": rows}
 
     @property
     def complete(self) -> bool:
@@ -475,11 +912,11 @@ class CampaignTable:
 
     def read_rows(self, columns=None, filters=None) -> "pa.Table":
         """Rows (all, or the selected columns and pyarrow ``filters``)."""
-        return pq.read_table(self.path, columns=columns, filters=filters)
+        return _read_table(self.path, columns, filters)
 
     def read_facts(self, columns=None) -> "pa.Table":
         """The per-recording table."""
-        return pq.read_table(self.facts_path, columns=columns)
+        return _read_table(self.facts_path, columns)
 
     def analysed_sha256(self) -> frozenset:
         """SHA-256 of the recordings analysed without error."""
@@ -492,9 +929,9 @@ class CampaignTable:
         Reads both files in batches, so memory is bounded by a batch and one recording
         whatever the campaign's size.
         """
-        rows_iter = _groups(pq.ParquetFile(self.path).iter_batches(batch_size=batch_rows))
+        rows_iter = _groups(_batches(self.path, batch_rows))
         pending = next(rows_iter, None)
-        for batch in pq.ParquetFile(self.facts_path).iter_batches(batch_size=1024):
+        for batch in _batches(self.facts_path, 1024):
             for fact in batch.to_pylist():
                 if fact["status"] != "ok":
                     yield fact, None
@@ -504,6 +941,18 @@ class CampaignTable:
                                       str(self.path), "campaign_order")
                 yield fact, pending[1]
                 pending = next(rows_iter, None)
+
+
+def _batches(path, batch_rows: int):
+    """A file's record batches, a damaged page named as the file's damage."""
+    pf = _parquet_file(path)
+    it = pf.iter_batches(batch_size=batch_rows)
+    while True:
+        with _damage_named(path):
+            batch = next(it, None)
+        if batch is None:
+            return
+        yield batch
 
 
 def _groups(batches):
@@ -526,24 +975,34 @@ def _groups(batches):
         yield key, pa.concat_tables(held)
 
 
-def open_campaign(path) -> CampaignTable:
+def open_campaign(path, *, verify: bool = True) -> CampaignTable:
     """Open ``campaign.parquet`` and the facts table beside it.
+
+    Parameters
+    ----------
+    path : str or Path
+    verify : bool
+        Check both files against their own metadata first (:func:`verify_file`: schema,
+        row count, content hash; reads both files once).
 
     Raises
     ------
     InputError
         Either file is missing.
     FormatError
-        Not a campaign table, an unsupported schema version, or two files of different runs.
+        Not a campaign table, an unsupported schema version, two files of different runs,
+        or a damaged file (named).
     """
     require_pyarrow()
     path = Path(path)
-    meta = _read_meta(path, "rows")
     fpath = facts_path_for(path)
-    fmeta = _read_meta(fpath, "recordings")
+    meta, fmeta = (_read_meta(p, kind) for p, kind in ((path, "rows"), (fpath, "recordings")))
     if fmeta.get("run") != meta.get("run"):
         raise FormatError(f"{fpath.name} beside it belongs to another campaign run",
                           str(path), "campaign_pair")
+    if verify:
+        verify_file(path, "rows")
+        verify_file(fpath, "recordings")
     return CampaignTable(path=path, facts_path=fpath, metadata=meta)
 
 
@@ -553,8 +1012,11 @@ def identification_points(path, mode: str, signals, harmonics, test_points: str 
 
     The same points :func:`hhcctl.pipelines.identification.identify` builds from the
     recordings: F and its variance from the stored window means and standard errors,
-    gamma from the stored header controls, the steady verdict over the chosen signals and
-    harmonics by :func:`~hhcctl.pipelines.analysis.overall_steady`.
+    gamma from the stored header controls, and the steady verdict of
+    :attr:`~hhcctl.pipelines.analysis.AnalysisResult.steady`: the stored one
+    (``recording_steady``) when the campaign was analysed with exactly these signals and
+    harmonics, else the same rule (:func:`~hhcctl.pipelines.analysis.overall_steady`,
+    settling and a kept transient included) over the chosen pairs' stored verdicts.
 
     Parameters
     ----------
@@ -575,6 +1037,8 @@ def identification_points(path, mode: str, signals, harmonics, test_points: str 
     ------
     InputError
         No recording matches, or a matching recording lacks a requested signal or harmonic.
+    FormatError
+        The table is damaged (named).
     """
     from hhcctl.pipelines.analysis import drift_message, overall_steady
     from hhcctl.controls import gamma_from_controls
@@ -582,20 +1046,31 @@ def identification_points(path, mode: str, signals, harmonics, test_points: str 
 
     camp = open_campaign(path)
     signals, harmonics = list(signals), [int(n) for n in harmonics]
-    filters = [("signal", "in", signals), ("n", "in", harmonics)]
-    t = camp.read_rows(filters=filters)
+    # Filtered here, not by pyarrow: its filters skip row groups by the footer's
+    # statistics, which no checksum covers.
+    t = camp.read_rows()
+    keep = pc.and_(pc.is_in(t.column("signal"), value_set=pa.array(signals, pa.string())),
+                   pc.is_in(t.column("n"), value_set=pa.array(harmonics, pa.int32())))
+    t = t.filter(keep)
     if test_points:
         tp = pc.fill_null(t.column("test_point"), "")
         names = [v for v in pc.unique(tp).to_pylist() if fnmatch.fnmatchcase(v, test_points)]
         t = t.filter(pc.is_in(tp, value_set=pa.array(names, pa.string())))
-    facts = camp.read_facts(columns=["file", "sha256", "status", "controls"])
-    controls = {(f, h): c for f, h, c, st in zip(*(facts.column(k).to_pylist() for k in (
-        "file", "sha256", "controls", "status"))) if st == "ok"}
+    facts = camp.read_facts(columns=["file", "sha256", "status", "unsteady", "start_utc_header"])
+    unsteady, header_start = {}, {}
+    for f, h, u, st, start in zip(*(facts.column(k).to_pylist() for k in (
+            "file", "sha256", "unsteady", "status", "start_utc_header"))):
+        if st == "ok":
+            unsteady[(f, h)], header_start[(f, h)] = u, start
+    opts = camp.options
+    same_pairs = (opts.get("signals") is not None and list(opts["signals"]) == signals
+                  and [int(n) for n in opts["harmonics"]] == harmonics)
     if t.num_rows == 0:
         raise InputError("no rows match " + (f"--test-points {test_points!r} and " if test_points
                                               else "") + f"signals {','.join(signals)}, "
                          f"harmonics {','.join(map(str, harmonics))}", str(path))
     points = []
+    labels = _row_labels(signals, harmonics)
     for (file, sha), g in _groups(t.to_batches()):
         got = {(r["signal"], r["n"]): r for r in g.to_pylist()}
         missing = [f"{s} {n}/rev" for n in harmonics for s in signals if (s, n) not in got]
@@ -603,18 +1078,24 @@ def identification_points(path, mode: str, signals, harmonics, test_points: str 
             raise InputError(f"{file} has no rows for {', '.join(missing)} (analyse the "
                              "campaign with those signals and harmonics, --hub for hub loads)",
                              str(path))
-        labels = _row_labels(signals, harmonics)
         F = np.array([got[(s, n)][p] for s, n, p in labels], float)
         var = np.array([got[(s, n)]["se_s" if p == "s" else "se_c"] ** 2 for s, n, p in labels])
         ok = np.array([[got[(s, n)]["steady"] for s in signals] for n in harmonics])
         first = got[(signals[0], harmonics[0])]
-        steady = overall_steady(ok, harmonics, first["revolutions_used"])
-        why = [drift_message(s, n, got[(s, n)]["drift"], got[(s, n)]["drift_z"],
-                             got[(s, n)]["unit"]) for n in harmonics for s in signals
-               if not got[(s, n)]["steady"]]
-        ctl = json.loads(controls.get((file, sha), "null"))
+        if same_pairs:
+            steady, why = bool(first["recording_steady"]), list(unsteady.get((file, sha)) or [])
+        else:
+            steady = overall_steady(ok, harmonics, first["revolutions_used"],
+                                    settled=bool(first["settled"]),
+                                    transient_kept=int(first["transient_kept"]))
+            why = [m for m in (unsteady.get((file, sha)) or [])
+                   if m.startswith(("does not settle", "starts with a settling"))]
+            why += [drift_message(s, n, got[(s, n)]["drift"], got[(s, n)]["drift_z"],
+                                  got[(s, n)]["unit"]) for n in harmonics for s in signals
+                    if not got[(s, n)]["steady"] and (n != 0 or all(h == 0 for h in harmonics))]
+        ctl = controls_from_columns(first)
         points.append(IdentificationPoint(
-            file=file, sha256=sha, start_utc=first["start_utc"],
+            file=file, sha256=sha, start_utc=str(header_start.get((file, sha)) or ""),
             t_pulse_ns=int(first["first_t_pulse_ns"]),
             gamma=gamma_from_controls(ctl, mode, file), F=F, variance=var, steady=steady,
             reason="" if steady else "not steady: " + "; ".join(why), controls=ctl,

@@ -67,11 +67,18 @@ def parse_hhc(text: str) -> dict:
               help="Start with the baseline loads settling to the new ones, time constant "
                    "in revolutions (0: none).")
 @model_error_options
+@click.option("--test-point", default=None, metavar="NAME",
+              help="The recording's test point (the scenario's by default).")
+@click.option("--start", default=None, metavar="ISO-TIME",
+              help="The recording's start_utc, e.g. 2026-05-12T10:31:05Z (default: now; "
+                   "with --schedule, point 1's, the others one recording apart). Give it "
+                   "for reproducible files.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output .tdx file.")
 @json_option
 def simulate_cmd(scenario, offsets, hhc, schedule, point, thrust_compensation, revs, seed,
                  no_settle, noise, recirculation, recirculation_tau, pickup, pickup_hz,
-                 speed_jitter, transient_tau, response_phase_deg, response_gain, output, as_json):
+                 speed_jitter, transient_tau, response_phase_deg, response_gain, test_point,
+                 start, output, as_json):
     """Simulate the rotor and balance and write a TEDAS-like recording.
 
     With --schedule, every point of an identification schedule (or only --point K) is
@@ -80,8 +87,11 @@ def simulate_cmd(scenario, offsets, hhc, schedule, point, thrust_compensation, r
     """
     import dataclasses
 
-    from hhcctl.hil.simulate import simulate, simulate_schedule
+    from hhcctl.hil.simulate import check_test_point, parse_start, simulate, simulate_schedule
 
+    start_ns = None if start is None else parse_start(start)
+    if test_point is not None:
+        check_test_point(test_point)
     if schedule is None and point is not None:
         raise InputError("--point needs --schedule")
     if schedule is not None and (offsets is not None or hhc is not None or thrust_compensation):
@@ -98,7 +108,7 @@ def simulate_cmd(scenario, offsets, hhc, schedule, point, thrust_compensation, r
         if schedule is not None:
             res = simulate_schedule(scenario, schedule, path=output, point=point, revs=revs,
                                     seed=seed, settle=not no_settle, disturbances=over,
-                                    on_progress=bar)
+                                    test_point=test_point, start_ns=start_ns, on_progress=bar)
             runs = res.results
         else:
             runs = [simulate(scenario,
@@ -107,7 +117,8 @@ def simulate_cmd(scenario, offsets, hhc, schedule, point, thrust_compensation, r
                              thrust_compensation=thrust_compensation, revs=revs, seed=seed,
                              settle=not no_settle, disturbances=over,
                              transient_tau=transient_tau, response_phase_deg=response_phase_deg,
-                             response_gain=response_gain, path=output, on_progress=bar)]
+                             response_gain=response_gain, test_point=test_point,
+                             start_ns=start_ns, path=output, on_progress=bar)]
     if as_json:
         echo_json({"recordings": [dataclasses.asdict(r) for r in runs]})
         return
