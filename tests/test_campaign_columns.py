@@ -112,13 +112,17 @@ def test_phase_and_standard_errors_against_an_analytic_signal(table):
         assert abs((r["phase_deg"] - want + 180) % 360 - 180) <= tol_deg, (i, r["phase_deg"], want)
         assert r["amp"] == pytest.approx(amp, abs=0.05)
         assert rows[(str(a), f"Z{i + 1}", 0)]["phase_deg"] is None
-    for i in range(4):  # noisy: first-order propagation of se_c and se_s
-        r = rows[(str(b), f"Z{i + 1}", 1)]
-        c, s, A = r["c"], r["s"], np.hypot(r["c"], r["s"])
-        assert r["se_amp"] == pytest.approx(np.hypot(c * r["se_c"], s * r["se_s"]) / A, rel=1e-12)
-        assert r["se_phase_deg"] == pytest.approx(
-            np.degrees(np.hypot(s * r["se_c"], c * r["se_s"]) / A ** 2), rel=1e-12)
-        assert r["se_amp"] > 0 and r["se_phase_deg"] > 0
+    res = analyze(b, harmonics=(0, 1, 2))
+    for i in range(4):  # noisy: the analysis result's own figures, unrounded
+        sig = f"Z{i + 1}"
+        r, st = rows[(str(b), sig, 1)], res.stats(sig, 1)
+        for k in ("phase_deg", "clock", "se_c_eff", "se_s_eff", "se_amp", "se_phase_deg"):
+            assert r[k] == getattr(st, k), (sig, k)
+        assert r["se_amp"] > 0 and r["se_phase_deg"] > 0 and r["se_c_eff"] >= r["se_c"] * 0.5
+        assert rows[(str(b), sig, 0)]["phase_deg"] is None
+        assert rows[(str(b), sig, 0)]["clock"] is None
+    schema = pq.read_schema(camp.path)
+    assert schema.field("phase_deg").type == pa.float64() and schema.field("clock").type == pa.string()
 
 
 def test_run_and_phase_come_from_the_work_folder(tmp_path):

@@ -120,9 +120,10 @@ def rows_schema() -> "pa.Schema":
     return pa.schema([
         *_identity_fields(),
         ("signal", s), ("unit", s), ("n", i32),
-        ("c", f64), ("s", f64), ("amp", f64), ("phase_deg", f64),
+        ("c", f64), ("s", f64), ("amp", f64), ("phase_deg", f64), ("clock", s),
         ("std_c", f64), ("std_s", f64), ("se_c", f64), ("se_s", f64),
-        ("se_amp", f64), ("se_phase_deg", f64), ("count", i32),
+        ("se_c_eff", f64), ("se_s_eff", f64), ("se_amp", f64), ("se_phase_deg", f64),
+        ("count", i32),
         ("steady", pa.bool_()), ("drift", f64), ("drift_z", f64),
         ("recording_steady", pa.bool_()), ("settled", pa.bool_()), ("transient_kept", i32),
         ("revolutions_total", i32), ("revolutions_used", i32),
@@ -314,27 +315,21 @@ def _settling(doc: dict) -> int:
     return int(doc["revolutions"].get("settling", 0) or 0)
 
 
-def _polar(h: dict, n: int) -> dict:
-    """Amplitude's standard error, phase and its standard error of one (signal, n).
+#: The analysis result's phase and standard-error figures, as columns (docs/analysis.md).
+_POLAR = ("phase_deg", "clock", "se_c_eff", "se_s_eff", "se_amp", "se_phase_deg")
 
-    Phase as the n/rev component ``A cos(n psi - phase)``: ``atan2(s, c)`` in degrees
-    0..360 (null for n = 0). The standard errors by first-order propagation of ``se_c``
-    and ``se_s`` (taken as independent); null where the amplitude is zero. Values the
-    analysis result carries itself are used as they are.
-    """
-    c, s, se_c, se_s = h["c"], h["s"], h["se_c"], h["se_s"]
-    amp = float(np.hypot(c, s))
-    if n == 0:
-        phase = se_phase = None
-        se_amp = se_c
-    elif amp > 0:
-        phase = float(np.degrees(np.arctan2(s, c)) % 360.0)
-        se_amp = float(np.hypot(c * se_c, s * se_s) / amp)
-        se_phase = float(np.degrees(np.hypot(s * se_c, c * se_s) / amp ** 2))
-    else:
-        phase = se_amp = se_phase = None
-    return {"phase_deg": h.get("phase_deg", phase), "se_amp": h.get("se_amp", se_amp),
-            "se_phase_deg": h.get("se_phase_deg", se_phase)}
+
+def _polar(result, signal: str, n: int) -> dict:
+    """Phase, clock position and the effective standard errors of one (signal, n), from
+    the analysis result unrounded (its JSON rounds them to what they support); null where
+    the result has none (n = 0's phase, a result without standard errors)."""
+    st = result.stats(signal, n)
+    out = {}
+    for k in _POLAR:
+        v = getattr(st, k, None)
+        out[k] = None if v is None or v == "" or (isinstance(v, float) and not np.isfinite(v)) \
+            else v
+    return out
 
 
 def _verdict(doc: dict) -> dict:
@@ -374,7 +369,7 @@ def recording_rows(result, *, file: str, sha256: str, role: dict | None = None) 
     for sig, by_n in doc["harmonics"].items():
         for n, h in by_n.items():
             rows.append({**common, "signal": sig, "unit": doc["units"].get(sig, ""),
-                         "n": int(n), **_polar(h, int(n)), **{k: h[k] for k in (
+                         "n": int(n), **_polar(result, sig, int(n)), **{k: h[k] for k in (
                              "c", "s", "amp", "std_c", "std_s", "se_c", "se_s", "count",
                              "steady", "drift", "drift_z")}})
     return pa.Table.from_pylist(rows, schema=rows_schema())
