@@ -818,8 +818,12 @@ def _analyze(rec, harmonics, signals, hub, revs, settle, chunk_revs, interferenc
             sig_c.append(cs[:, :, tidx] @ row)
             sig_s.append(ss[:, :, tidx] @ row)
             units[sig] = "N" if sig.startswith("F") else "N*m"
-    c_all = np.stack(sig_c, axis=-1)
-    s_all = np.stack(sig_s, axis=-1)
+    if wanted == read:
+        c_all, s_all = cs, ss    # the channels themselves, in order: no copy
+    else:
+        c_all = np.stack(sig_c, axis=-1)
+        s_all = np.stack(sig_s, axis=-1)
+    del sig_c, sig_s, cs, ss
     # Settling transient: judged on exactly the pairs requested, then left out of
     # everything below (statistics, verdict, interference search).
     settled = True

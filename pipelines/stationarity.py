@@ -116,7 +116,8 @@ def _detrend(x: np.ndarray) -> np.ndarray:
     t = np.arange(R, dtype=float) - (R - 1) / 2.0
     xm = x - x.mean(axis=0)
     b = np.tensordot(t, xm, axes=(0, 0)) / max((t * t).sum(), 1e-300)
-    return xm - t.reshape((R,) + (1,) * (x.ndim - 1)) * b
+    xm -= t.reshape((R,) + (1,) * (x.ndim - 1)) * b
+    return xm
 
 
 #: Bytes of complex spectrum per block of series in the FFT autocorrelation (bounds memory
@@ -353,10 +354,12 @@ def settling_length(c: np.ndarray, s: np.ndarray, orders) -> Settling:
     x = np.concatenate([c.reshape(R, -1), s[:, nonzero].reshape(R, -1)], axis=1)
     half = x[R // 2:]
     sig2 = half.var(axis=0, ddof=1)
-    live = sig2 > 1e-18 * (1.0 + (half * half).mean(axis=0))
+    live = sig2 > 1e-18 * (1.0 + np.einsum("rj,rj->j", half, half) / half.shape[0])
     if not live.any():
         return Settling(0, True, 0.0)
-    x = x[:, live] / np.sqrt(sig2[live])
+    if not live.all():
+        x = x[:, live]
+    x /= np.sqrt(sig2[live])   # in place: one copy of the series, however long
     total, zmax = 0, 0.0
     while True:
         d, z = _settling_pass(x[total:], d_max - total, ndtri)
@@ -381,7 +384,11 @@ def _settling_pass(x: np.ndarray, d_max: int, ndtri) -> tuple[int, float]:
     h = max(4, R // 8)
     head, rest = x[:h], x[h:]
     er = _detrend(rest)
-    tau = np.maximum(autocorrelation_time(er), autocorrelation_time(er, pool=True))
+    # each series' and the family's pooled tau from one set of lagged products
+    rho = _acf((er,), None)
+    del er
+    tau = np.maximum(_tau_from_acf(rho, rest.shape[0]),
+                     _tau_from_acf(rho.reshape(rho.shape[0], -1).mean(axis=1), rest.shape[0]))
     se = np.sqrt(rest.var(axis=0, ddof=1) * tau * (1.0 / h + 1.0 / rest.shape[0]))
     z = np.abs(head.mean(axis=0) - rest.mean(axis=0)) / np.maximum(se, 1e-300)
     crit = float(ndtri(1.0 - defaults.SETTLE_ALPHA / (2.0 * x.shape[1])))
