@@ -1006,7 +1006,6 @@ def _spectral_tones(x: np.ndarray) -> list[tuple]:
     flat = _remove_orders(x).reshape(N, C)
     win = np.hanning(N)
     power = np.abs(np.fft.rfft(flat * win[:, None], axis=0)) ** 2
-    t = np.arange(N) / S
     parts = np.array_split(np.arange(N), defaults.INTERFERENCE_SEGMENTS)
     starts = np.array([g[0] for g in parts])
     out = []
@@ -1050,22 +1049,32 @@ def _spectral_tones(x: np.ndarray) -> list[tuple]:
             fbin = b + float(np.clip(delta, -0.5, 0.5))
             f_rev = fbin / R  # cycles per revolution: N samples span R revolutions
             # Least-squares amplitude and phase at that frequency (exact for a pure tone).
-            # The residual had its synchronous average removed: remove it from the basis
+            # The basis cos/sin(2 pi f t) is Re/Im of z = e^{i 2 pi f r} e^{i 2 pi f j/S}
+            # (an outer product: R + S exponentials, no large-argument cosines). The
+            # residual had its synchronous average removed: remove it from the basis
             # too, so the fit is exact rather than short by the tone's own average.
-            basis = np.stack([np.cos(2 * np.pi * f_rev * t), np.sin(2 * np.pi * f_rev * t)], 1)
-            basis = _remove_orders(basis.reshape(R, S, 2)).reshape(N, 2)
+            # The average over revolutions acts on the revolution factor alone.
+            u = _remove_orders(np.exp(2j * np.pi * f_rev * np.arange(R))[:, None])[:, 0]
+            z = np.outer(u, np.exp(2j * np.pi * f_rev * np.arange(S) / S)).ravel()
             y = flat[:, ci]
-            # Normal equations of each part (B_g' B_g, B_g' y_g); the whole run's are their sum.
-            bb = np.add.reduceat(basis[:, :, None] * basis[:, None, :], starts, axis=0)
-            by = np.add.reduceat(basis * y[:, None], starts, axis=0)
+            # Normal equations of each part (B_g' B_g, B_g' y_g) from three complex sums:
+            # cos.cos = (|z|^2 + Re z^2)/2, sin.sin = (|z|^2 - Re z^2)/2, cos.sin = Im z^2/2.
+            zz = np.add.reduceat(z * z, starts)
+            az = np.add.reduceat(z.real * z.real + z.imag * z.imag, starts)
+            zy = np.add.reduceat(z * y, starts)
+            bb = np.empty((starts.size, 2, 2))
+            bb[:, 0, 0] = 0.5 * (az + zz.real)
+            bb[:, 1, 1] = 0.5 * (az - zz.real)
+            bb[:, 0, 1] = bb[:, 1, 0] = 0.5 * zz.imag
+            by = np.stack([zy.real, zy.imag], axis=-1)
             coef = np.linalg.solve(bb.sum(axis=0), by.sum(axis=0))
             # A line is coherent: every quarter of the run sees the same amplitude and
             # phase. Random modulation of the orders (recirculation) is not, however sharp
             # its periodogram peaks look.
             zc = np.linalg.solve(bb, by[..., None])[..., 0]
-            z = zc[:, 0] - 1j * zc[:, 1]
-            zm = z.mean()
-            if np.abs(z - zm).max() > defaults.INTERFERENCE_COHERENCE * abs(zm):
+            zpart = zc[:, 0] - 1j * zc[:, 1]
+            zm = zpart.mean()
+            if np.abs(zpart - zm).max() > defaults.INTERFERENCE_COHERENCE * abs(zm):
                 continue
             amp = float(np.hypot(*coef))
             phase = float(np.arctan2(-coef[1], coef[0]))
@@ -1153,11 +1162,18 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
     return _line_test_near(X[:, near, :], near, S, f_rev, phases, known)
 
 
-def _line_test_near(Xn: np.ndarray, near, S: int, f_rev: float, phases: np.ndarray,
-                    known=()):
-    """:func:`line_test` on the spectra ``Xn`` (R, 4, C) of the orders ``near`` only."""
+def _line_test_near(Xn: np.ndarray, near, S: int, f_rev, phases: np.ndarray, known=()):
+    """:func:`line_test` on the spectra ``Xn`` (R, 4, C) of the orders ``near`` only.
+
+    ``f_rev`` may be an array (F,) of frequencies sharing those orders, with ``phases``
+    (F, R): the F tests then run as one batch (the frequency grid around a known line)
+    and every result has shape (F, C).
+    """
     from scipy.special import fdtrc
 
+    single = np.ndim(f_rev) == 0
+    f_all = np.atleast_1d(np.asarray(f_rev, dtype=float))
+    ph_all = np.asarray(phases, dtype=float).reshape(f_all.size, -1)
     gain = np.where(np.asarray(near) == 0, 1.0 / S, 2.0 / S)[None, :, None]
     y = np.concatenate([Xn.real * gain, -Xn.imag * gain], axis=1)        # (R, 2K, C)
 
@@ -1169,45 +1185,49 @@ def _line_test_near(Xn: np.ndarray, near, S: int, f_rev: float, phases: np.ndarr
     for f_k, amp_k, ph_k, phases_k in known:
         Gk = unit(f_k, phases_k)
         y = y - Gk @ np.stack([amp_k * np.cos(ph_k), amp_k * np.sin(ph_k)])
-    G = unit(f_rev, phases)
-    dy, dG = np.diff(y, axis=0), np.diff(G, axis=0)
+    G = np.stack([unit(f, ph) for f, ph in zip(f_all, ph_all)])          # (F, R, 2K, 2)
+    dy, dG = np.diff(y, axis=0), np.diff(G, axis=1)
     # Weights: 1 / the increments' variance, floored at the rounding of the channel's own
     # scale, so a noise-free recording (identical revolutions: no increments at all) gets
     # large but finite weights whose sums cannot overflow.
     rms = np.sqrt((y * y).mean(axis=(0, 1)))                                # (C,)
     w = 1.0 / np.maximum(dy.var(axis=0), np.maximum((1e-12 * rms) ** 2, 1e-300))  # (2K, C)
-    live = np.abs(dG).sum(axis=(0, 2)) > 1e-12                             # orders it reaches
-    w = w * live[:, None]
+    live = np.abs(dG).sum(axis=(1, 3)) > 1e-12                             # orders it reaches
+    w = w[None] * live[:, :, None]                                         # (F, 2K, C)
     # The weighted normal equations as batched products (per series j, then weighted
     # sums over j): A[c] = sum_j w_jc dG_j' dG_j, b[c] = sum_j w_jc dG_j' dy_jc.
-    dGt = dG.transpose(1, 2, 0)                                            # (2K, 2, R-1)
-    A = np.tensordot(w, dGt @ dGt.transpose(0, 2, 1), axes=(0, 0))         # (C, 2, 2)
-    b = ((dGt @ dy.transpose(1, 0, 2)) * w[:, None, :]).sum(axis=0).T      # (C, 2)
+    dGt = dG.transpose(0, 2, 3, 1)                                         # (F, 2K, 2, R-1)
+    A = np.einsum("fjc,fjpq->fcpq", w, dGt @ dGt.transpose(0, 1, 3, 2))     # (F, C, 2, 2)
+    b = ((dGt @ dy.transpose(1, 0, 2)[None]) * w[:, :, None, :]).sum(axis=1)
+    b = b.transpose(0, 2, 1)                                               # (F, C, 2)
     with np.errstate(over="ignore", divide="ignore", invalid="ignore", under="ignore"):
         Ai = np.linalg.pinv(A)
-        beta = (Ai @ b[..., None])[..., 0]                                  # (C, 2)
-        resid = dy - dG @ beta.T
+        beta = (Ai @ b[..., None])[..., 0]                                  # (F, C, 2)
+        resid = dy[None] - dG @ beta.transpose(0, 2, 1)[:, None]            # (F, R-1, 2K, C)
         # Sandwich covariance with one score per revolution: the orders of one transducer
         # share the hub's wander (a Z reading's n/rev holds hub n and n +- 1/rev), so the
         # series of a revolution are not independent observations; the revolutions'
         # scores are nearly so after differencing, and their own correlation time is
         # allowed for.
-        u = (dG.transpose(0, 2, 1) @ (resid * w)).transpose(0, 2, 1)     # (R-1, C, 2)
-        n = u.shape[0]
-        tau = stationarity.autocorrelation_time(u - u.mean(axis=0), pool_axes=0)
-        tau = tau.max(axis=-1)                                            # (C,)
-        ut = u.transpose(1, 2, 0)                                         # (C, 2, R-1)
-        B = (ut @ ut.transpose(0, 2, 1)) * (n / max(n - 2, 1)) * tau[:, None, None]
+        u = (dG.transpose(0, 1, 3, 2) @ (resid * w[:, None])).transpose(0, 1, 3, 2)
+        n = u.shape[1]                                                     # u: (F, R-1, C, 2)
+        tau = stationarity.autocorrelation_time(
+            np.moveaxis(u - u.mean(axis=1, keepdims=True), 1, 0), pool_axes=0)
+        tau = tau.max(axis=-1)                                            # (F, C)
+        ut = u.transpose(0, 2, 3, 1)                                      # (F, C, 2, R-1)
+        B = (ut @ ut.transpose(0, 1, 3, 2)) * (n / max(n - 2, 1)) * tau[..., None, None]
         cov = Ai @ B @ Ai
         # Noise-free input: a floor far below any real line (rounding of the fit itself),
         # so an exact zero is no line and an exact line is very significant.
-        floor = (1e-9 * np.sqrt((y * y).mean(axis=(0, 1)))) ** 2 + np.finfo(float).tiny
-        cov = cov + floor[:, None, None] * np.eye(2)
-        chi = np.einsum("cp,cp->c", beta, np.linalg.solve(cov, beta[..., None])[..., 0])
+        floor = (1e-9 * rms) ** 2 + np.finfo(float).tiny
+        cov = cov + floor[None, :, None, None] * np.eye(2)
+        chi = np.einsum("fcp,fcp->fc", beta, np.linalg.solve(cov, beta[..., None])[..., 0])
     dfd = np.maximum(n / tau - 2.0, 1.0)
     p = np.nan_to_num(fdtrc(2.0, dfd, chi / 2.0), nan=1.0)
-    amp = np.hypot(beta[:, 0], beta[:, 1])
-    phase = np.arctan2(beta[:, 1], beta[:, 0])
+    amp = np.hypot(beta[..., 0], beta[..., 1])
+    phase = np.arctan2(beta[..., 1], beta[..., 0])
+    if single:
+        return amp[0], phase[0], p[0]
     return amp, phase, p
 
 
@@ -1257,27 +1277,30 @@ def _mains_lines(rec, used, run, channels, orders, rotor_hz, spectral, X, col, l
         ph[ci] = _line_test_near(Xn, _near_orders(f_tone, S), S, f_tone, phases)[1][0]
         known.append((f_tone, a, ph, phases))
 
-    def test(f_rev):
-        near = _near_orders(f_rev, S)
-        return _line_test_near(X[:, [col[n] for n in near], :], near, S, f_rev,
-                               2 * np.pi * f_rev * ri, known)
+    def test_grid(f_revs):
+        # The grid's frequencies, batched by the orders they fit on (usually all alike).
+        out = np.empty((3, f_revs.size, C))
+        nears = [tuple(_near_orders(f, S)) for f in f_revs]
+        for near in dict.fromkeys(nears):
+            idx = [g for g, nr in enumerate(nears) if nr == near]
+            fs = f_revs[idx]
+            res = _line_test_near(X[:, [col[n] for n in near], :], list(near), S, fs,
+                                  2 * np.pi * fs[:, None] * ri[None, :], known)
+            for q in range(3):
+                out[q, idx] = res[q]
+        return out
 
+    zero_df = int(np.flatnonzero(grid == 0)[0])
+    cols = np.arange(C)
     remaining = list(lines)
     while remaining:
         results = {}
         for f_hz in remaining:
-            best = None
-            for df in grid:
-                f_rev = (f_hz + df) / rotor_hz
-                amp, ph, p = test(f_rev)
-                if best is None:
-                    best = [np.full(C, f_rev), amp, ph, p]
-                better = p < best[3]
-                for k, v in enumerate((f_rev, amp, ph, p)):
-                    best[k] = np.where(better, v, best[k])
-                if df == 0:
-                    nominal = (amp, p)
-            results[f_hz] = (best, nominal)
+            f_revs = (f_hz + grid) / rotor_hz
+            amp, ph, p = test_grid(f_revs)                 # (grid, C)
+            g = np.argmin(p, axis=0)                       # the first smallest p, per channel
+            best = [f_revs[g], amp[g, cols], ph[g, cols], p[g, cols]]
+            results[f_hz] = (best, (amp[zero_df], p[zero_df]))
         f_hz = min(remaining, key=lambda f: results[f][0][3].min())
         best, (amp0, p0) = results[f_hz]
         # At the nominal frequency (not the grid's best): unbiased, so recordings of a
