@@ -15,7 +15,8 @@ channels at 51.2 kHz, streamed to disk in one-second segments by npTDMS) is impo
 own for reference. Goal: below 500 MB. The file is made in a temporary folder and
 deleted. Usage::
 
-    python benchmarks/bench_import.py [--seconds 30] [--repeats 3] [--size-gb 1.0] [--skip-memory]
+    python benchmarks/bench_import.py [--seconds 30] [--repeats 3] [--size-gb 1.0]
+                                      [--skip-memory] [--skip-speed]
 
 Set BENCH_DIR to put the temporary files on a disk with room (about 1.1 x --size-gb GB).
 """
@@ -164,9 +165,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--size-gb", type=float, default=1.0)
     ap.add_argument("--skip-memory", action="store_true")
+    ap.add_argument("--skip-speed", action="store_true")
     args = ap.parse_args()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"machine: {os.cpu_count()} cores, load average {load:.1f} at the start "
+          "(figures on a loaded machine are slower and noisier; the ratio is what counts)")
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as tmp:
-        speed(Path(tmp), args.seconds, args.repeats)
+        if not args.skip_speed:
+            speed(Path(tmp), args.seconds, args.repeats)
         if not args.skip_memory:
             memory(Path(tmp), args.size_gb)
 
