@@ -461,3 +461,17 @@ def test_map_balance_and_full_scale_are_checked_before_writing(tmp_path):
     mp = map_file(tmp_path, chan + "full_scale = [10, -10]\n")
     refused(run("import", src, "--tacho", "tacho", "--map", mp, "-o", out), out, "rig.toml",
             "channel Z1: full_scale [10.0, -10.0] is not [low, high] with low < high")
+
+
+def test_a_sine_tacho_at_few_samples_per_revolution_is_not_taken_for_noise(tmp_path):
+    # a magnetic pick-up's once-per-revolution sine, 57 samples per revolution, a little
+    # noise: its slope is not noise (the estimate uses second differences)
+    fs = 1000
+    t = np.arange(int(4.0 * fs)) / fs
+    psi = azimuth(t)
+    rng = np.random.default_rng(8)
+    chans = {"ai0": (loads(psi, "Z1"), "N"),
+             "pickup": (np.sin(psi) + rng.normal(0, 0.002, len(t)), "V")}
+    src = write_csv(tmp_path / "sine.csv", t, chans)
+    r = run("import", src, "--tacho", "pickup", "--tacho-level", 0.0, "-o", tmp_path / "s.tdx")
+    assert r.exit_code == 0, r.output

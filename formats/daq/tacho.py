@@ -64,10 +64,12 @@ class TachoLevels:
     low, high : float
         The 0.1 and 99.9 percentiles, the channel's unit.
     noise_rms : float
-        Robust noise estimate: ``1.4826 * median |x[i+1] - x[i]| / sqrt(2)`` (the median of
-        the per-block values). The pulse edges are a small share of the differences and
-        do not move the median; a slow signal (a once-per-revolution sine) adds its slope,
-        far below its swing at any DAQ rate.
+        Robust noise estimate from second differences,
+        ``1.4826 * median |x[i+2] - 2 x[i+1] + x[i]| / sqrt(6)`` (the median of the
+        per-block values; white noise of rms s gives second differences of rms
+        ``sqrt(6) s``). The pulse edges are a small share of the differences and do not
+        move the median; a slow signal (a once-per-revolution sine) adds only its
+        curvature, ``(2 pi / samples per revolution)^2`` of its amplitude.
     """
 
     low: float
@@ -96,9 +98,9 @@ def tacho_levels(source, ch) -> TachoLevels:
         lo, hi = np.percentile(v, [0.1, 99.9])
         lows.append(lo)
         highs.append(hi)
-        if len(v) > 1:
-            d = np.abs(np.diff(v[:_NOISE_SAMPLES + 1]))
-            noise.append(float(np.median(d)) * 1.4826 / np.sqrt(2.0))
+        if len(v) > 2:
+            d = np.abs(np.diff(v[:_NOISE_SAMPLES + 2], 2))
+            noise.append(float(np.median(d)) * 1.4826 / np.sqrt(6.0))
     return TachoLevels(float(min(lows)), float(max(highs)),
                        float(np.median(noise)) if noise else 0.0)
 
