@@ -221,6 +221,16 @@ class ControlSpec:
         the unobservable directions of T under the rank rule
         (:meth:`hhcctl.pipelines.tmatrix.TMatrix.observability`). What the thrust
         equality already fixes is taken out of them.
+    cautious : ndarray, shape (n, n), optional
+        The cautious term ``C`` (load units^2 per deg^2, absolute): the step also pays
+        ``(gamma - gamma_k)^T C (gamma - gamma_k)``, the expected extra load norm from T's
+        own uncertainty, ``C = sum_i w_F,i sigma_i^2 P`` (``cov(T[i, :]) = sigma_i^2 P``):
+        the control change shrinks where T is uncertain and not where it is well known.
+    weight_T : ndarray, shape (m, n), optional
+        The T whose ``trace(T^T W_F T) / n`` sets the weight scale s (default ``T``): the
+        untruncated T when ``T`` is its rank-rule truncation, so that the control weights
+        do not vanish with the directions the rank rule drops (a truncated T of rank 0
+        would give s = 0).
     """
 
     mode: str
@@ -238,6 +248,8 @@ class ControlSpec:
     w_dgamma: object = 1.0e-4
     weights_relative: bool = True
     thrust_compensation: bool = False
+    weight_T: np.ndarray | None = None
+    cautious: np.ndarray | None = None
 
     @classmethod
     def from_defaults(cls, mode, labels, rows, T, delta, values=None, **overrides):
@@ -383,13 +395,20 @@ class Controller:
         wF = _diag(wF, m, "w_F")
         M1 = T.T * wF                                         # T^T W_F, (n, m)
         TWT = M1 @ T
-        scale = float(np.trace(TWT)) / n if s.weights_relative else 1.0
+        Tw = T if s.weight_T is None else np.asarray(s.weight_T, dtype=float)
+        if Tw.shape != T.shape or not np.all(np.isfinite(Tw)):
+            raise InputError(f"weight_T must be a finite {m} x {n} matrix")
+        scale = float(np.sum(wF[:, None] * Tw * Tw)) / n if s.weights_relative else 1.0
         scale = scale if scale > 0 else 1.0
         self.weight_scale = scale
         Wg = _diag(s.w_gamma, n, "w_gamma") * scale
         Wd = _diag(s.w_dgamma, n, "w_dgamma") * scale
-        H = TWT + np.diag(Wg + Wd)
-        self._wF, self._Wg, self._Wd = wF, Wg, Wd
+        C = np.zeros((n, n)) if s.cautious is None else np.asarray(s.cautious, dtype=float)
+        if C.shape != (n, n) or not np.all(np.isfinite(C)):
+            raise InputError(f"the cautious term must be a finite {n} x {n} matrix")
+        C = 0.5 * (C + C.T)
+        H = TWT + np.diag(Wg + Wd) + C
+        self._wF, self._Wg, self._Wd, self._C = wF, Wg, Wd, C
         self.H = H
         lam = float(s.min_adjust) * scale * s.delta
         nt = n if lam > 0 else 0
@@ -411,7 +430,7 @@ class Controller:
             P[nzg:, nzg:] += 1e-10 * scale * np.eye(nt)
         # q = Q1 F - Q2 gamma_k + qt
         self._Q1 = E.T @ M1
-        self._Q2 = E.T @ (TWT + np.diag(Wd))
+        self._Q2 = E.T @ (TWT + np.diag(Wd) + C)
         self._qt = np.zeros(nz)
         self._qt[nzg:] = lam
         # inequalities: G z <= h0 + Hg gamma_k
@@ -911,7 +930,7 @@ class ControlStep:
         F_pred, gamma = self.F_pred, self.gamma
         dg = gamma - self.gamma_prev
         return 0.5 * float(F_pred @ (c._wF * F_pred) + gamma @ (c._Wg * gamma)
-                           + dg @ (c._Wd * dg)) + c._lam * float(np.abs(dg).sum())
+                           + dg @ (c._Wd * dg) + dg @ c._C @ dg) + c._lam * float(np.abs(dg).sum())
 
     def to_result(self) -> ControlResult:
         """The plain (picklable) :class:`ControlResult`."""

@@ -44,7 +44,7 @@ from hhcctl.controls import (CONSTRAINTS, MODES, ControlLimits, control_labels,
 from hhcctl.errors import FormatError, InputError, RefusedError
 
 __all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256", "canonical_tag", "signing_key",
-           "propose"]
+           "propose", "propose_next", "check_resolves"]
 
 FORMAT = "hhcctl-proposal"
 VERSION = 2
@@ -419,6 +419,44 @@ def _check_referenced(ref: dict, key: str, base: Path, path: str, *, required: b
     return "verified"
 
 
+def check_resolves(tm, obs) -> None:
+    """Refuse a step from a T that resolves nothing, or less than it did when identified.
+
+    A rank-0 T (every direction below the rank rule's noise) truncates to round-off: its
+    "optimum" is a corner of the limits chosen by noise. A T whose effective rank fell
+    below the rank it had when it was identified (``quality.rank``, recorded by
+    :func:`hhcctl.pipelines.identification.identify`) has lost a direction to its own
+    uncertainty: a step along what remains would be solved from a model that no longer
+    describes what it did. Both are refusals, not steps.
+
+    Parameters
+    ----------
+    tm : TMatrix
+    obs : Observability
+        The rank rule at the threshold the proposal uses.
+
+    Raises
+    ------
+    RefusedError
+    """
+    from hhcctl.pipelines.tmatrix import RANK_SNR
+
+    n = len(obs.labels)
+    if obs.rank == 0:
+        raise RefusedError(f"T resolves none of its {n} control directions above its noise "
+                           f"(largest gain {obs.singular_values[0]:.3g} against noise "
+                           f"{obs.noise[0]:.3g}, rank rule {obs.snr_min:g}x): no step from it; "
+                           "identify again", tm.path)
+    ident = (tm.quality or {}).get("rank") or {}
+    want, snr = ident.get("effective_rank"), ident.get("snr_min", RANK_SNR)
+    if isinstance(want, int) and isinstance(snr, (int, float)) and snr > 0:
+        now = obs.rank if float(snr) == obs.snr_min else tm.observability(float(snr)).rank
+        if now < want:
+            raise RefusedError(f"T resolves {now} of {n} control directions, below the {want} "
+                               f"it resolved when identified: its uncertainty grew past the "
+                               "gain of a direction; no step from it; identify again", tm.path)
+
+
 def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
             thrust_compensation: bool | None = None, constraint: str | None = None,
             form: str | None = None, max_step: float | None = None,
@@ -498,10 +536,12 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
     comp = get("thrust_compensation", thrust_compensation)
     obs = tm.observability(float(_defaults.check_setting("controller.rank_snr",
                                                          get("rank_snr", rank_snr))))
+    check_resolves(tm, obs)
     spec = ControlSpec.from_defaults(
         tm.mode, labels, tm.rows, obs.truncate(tm.active), limit, defaults, thrust=thrust,
         constraint=constraint, form=form, max_step=max_step, min_adjust=min_adjust,
-        w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp)
+        w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp,
+        weight_T=tm.active)
     if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
         # HHC harmonics leave the mean thrust alone to first order; nothing to hold
         spec.thrust = "free"
@@ -603,3 +643,75 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
         created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
         .replace("+00:00", "Z"),
         extra={"revert": {"reason": reason}})
+
+
+def propose_next(tmatrix, recording, limit: float, *, step_gain: float | None = None,
+                 settings=None, **kw) -> Proposal:
+    """``hhcctl solve``: the next proposal under the step policy (docs/loop.md).
+
+    The policy's state is rebuilt from T's update history
+    (:meth:`hhcctl.pipelines.step_policy.StepPolicy.from_tmatrix`); which rule applies
+    depends on where ``recording`` stands in it:
+
+    * T's last point, after an update (``identify --prior``, or the anchor of a T on a
+      new rotor, ``identify --prior T --base BASELINE``): the policy decides: the first
+      step's gain (``first-step``), the step with its gain (``relaxed``, ``held``,
+      ``damped``), the revert to the best controls recorded (``revert``, a revert
+      proposal), or a refusal (``stop``);
+    * any other recording (a T as identified, the paper's frozen-T steps): a full step
+      (``full``).
+
+    ``proposal.extra["policy"]`` records ``{action, gain, revert_to, rule, reason}``.
+
+    Parameters
+    ----------
+    tmatrix : str, Path or TMatrix
+    recording : str or Path
+    limit : float
+    step_gain : float, optional
+        The operator's own step gain (rule ``operator``); a revert or a stop still holds.
+    settings : PolicySettings, optional
+    **kw
+        :func:`propose`'s controller settings.
+
+    Raises
+    ------
+    RefusedError
+        The policy stops (a second divergence in a row), T has no noise variance, or
+        :func:`propose`'s refusals.
+    """
+    from hhcctl.pipelines.step_policy import NextStep, StepPolicy
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
+    updates = [u for u in (tm.parameters or {}).get("updates", [])
+               if isinstance(u, dict) and u.get("kind") in ("step", "anchor")]
+    last = (tm.last_point or {}).get("sha256")
+    if updates and file_sha256(recording) == last:
+        nxt = StepPolicy.from_tmatrix(tm, settings).next()
+    else:
+        nxt = NextStep("step", 1.0, None, "full",
+                       "no step history of T ends at this recording: a full step as "
+                       "identified (identify --prior after each step, or --base to anchor "
+                       "a T on a new rotor first, lets the step policy judge the steps)")
+    if nxt.action == "stop":
+        raise RefusedError(f"step policy: {nxt.reason}", tm.path)
+    if nxt.action == "revert":
+        best = pol.state.best_F
+        prop = revert_proposal(tm, recording, nxt.revert_to, limit,
+                               reason=nxt.reason,
+                               loads_at_target=None if best is None
+                               else dict(zip(tm.rows, best)),
+                               constraint=kw.get("constraint") or "l1",
+                               thrust_compensation=bool(
+                                   kw["thrust_compensation"]
+                                   if kw.get("thrust_compensation") is not None
+                                   else tm.operating_point.get("thrust_compensation", False)))
+    else:
+        if step_gain is not None:
+            nxt = NextStep("step", float(step_gain), None, "operator",
+                           f"the operator's step gain {float(step_gain):.2g} (the policy "
+                           f"would take {nxt.gain:.2g}: {nxt.rule})")
+        prop = propose(tm, recording, limit, step_gain=nxt.gain, **kw)
+    prop.extra["policy"] = nxt.to_json()
+    return prop

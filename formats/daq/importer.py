@@ -15,6 +15,8 @@ revolution) are held whole.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -26,8 +28,10 @@ from hhcctl.atomic_files import file_sha256
 from hhcctl.errors import InputError
 from hhcctl.formats.daq.azimuth import AzimuthMap
 from hhcctl.formats.daq.channel_map import ChannelSpec, ImportMap, read_map
-from hhcctl.formats.daq.resample import band_limit, resample_channel
-from hhcctl.formats.daq.tacho import HYSTERESIS_FRACTION, clean_pulses, detect_pulses, tacho_levels
+from hhcctl.formats.daq.resample import band_limit, read_window, resample_window
+from hhcctl.formats.daq.tacho import (DEFAULT_ROTOR_BAND_HZ, RotorBand, check_noise_floor,
+                                      check_rotor_tacho, clean_pulses, detect_pulses,
+                                      hysteresis, tacho_levels)
 from hhcctl.formats.recording import STATUS_PULSE_INTERPOLATED, STATUS_SPEED_TOLERANCE
 
 __all__ = ["ImportSettings", "ImportResult", "import_recording", "DEFAULT_ROTOR"]
@@ -38,6 +42,8 @@ DEFAULT_ROTOR = {"blades": 4, "radius_m": 2.0, "speed_tolerance": 0.01}
 #: Counts a channel's recorded range maps to (the rest of int16 is headroom for the
 #: anti-alias filter's ripple on steps).
 _COUNTS_SPAN = 30000
+#: Worker threads for the per-channel filter and interpolation.
+_WORKERS = max(1, min(2, os.cpu_count() or 1))
 
 
 @dataclass
@@ -72,6 +78,12 @@ class ImportSettings:
         Hz, for a CSV without a time column.
     revs_per_chunk : int
         Revolutions resampled and written at a time.
+    delimiter, decimal : str or None
+        CSV: the delimiter (``,`` ``;`` ``tab``) and decimal mark (``.`` ``,``) when not
+        the detected ones.
+    rotor_hz : float or None
+        The rotor's nominal speed, Hz (``--rotor-hz``; overrides the map's
+        ``rotor.nominal_hz``): the tacho must show it within the header's tolerance.
     """
 
     tacho: str | None = None
@@ -87,6 +99,9 @@ class ImportSettings:
     time_column: str | None = None
     sample_rate: float | None = None
     revs_per_chunk: int = 128
+    rotor_hz: float | None = None
+    delimiter: str | None = None
+    decimal: str | None = None
 
 
 @dataclass
@@ -151,7 +166,10 @@ def _specs(source, settings: ImportSettings, imap: ImportMap, tacho_name: str) -
     where = f"map {imap.path}: " if imap.path else ""
     if settings.channels is not None:
         specs = []
-        for name, src in settings.channels:
+        for name, given in settings.channels:
+            src = source.resolve(given)  # a name, or inspect's number "7" / "#7"
+            if name == given:  # "ai3" or "7" alone keeps the source channel's name
+                name = src
             base = by_name.get(name, ChannelSpec(name=name, source=src))
             specs.append(ChannelSpec(**{**asdict(base), "source": src}))
     elif imap.channels is not None:
@@ -163,6 +181,11 @@ def _specs(source, settings: ImportSettings, imap: ImportMap, tacho_name: str) -
             raise InputError(f"no channel besides the tacho {tacho_name!r}", source.path)
     for s in specs:
         if s.source not in source.channel_names:
+            other = [c for c in source.others if c.name == s.source]
+            if other:
+                raise InputError(f"{where}channel {s.name}: {s.source!r} is a {other[0].kind} "
+                                 f"channel: it {other[0].reason}; only numeric channels are "
+                                 "imported", source.path)
             raise InputError(f"{where}channel {s.name}: no channel {s.source!r} in the file "
                              f"(channels: {', '.join(source.channel_names)})", source.path)
     return specs
@@ -244,11 +267,10 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
     imap = read_map(s.map_path) if s.map_path else ImportMap()
     opts = _tacho_options(s, imap)
     controls = _checked_controls(s, imap)
-    from concurrent.futures import ThreadPoolExecutor
-
     from hhcctl.formats.opening import open_time_source
 
-    with open_time_source(path, time_column=s.time_column, sample_rate=s.sample_rate) as src, \
+    with open_time_source(path, time_column=s.time_column, sample_rate=s.sample_rate,
+                          delimiter=s.delimiter, decimal=s.decimal) as src, \
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="hhcctl-sha256") as hasher:
         # The source is a regular file now (open_time_source checked it). Its sha256 (for
         # the header) is read in a thread while the tacho and the azimuth are worked out:
@@ -260,22 +282,39 @@ def import_recording(source_path, out_path, settings: ImportSettings | None = No
             raise InputError("--tacho NAME is required (channels: "
                              f"{', '.join(src.channel_names)})", path)
         tch = src.channel(tacho_name, "tacho channel")
+        tacho_name = tch.name  # the name when an index was given
         specs = _specs(src, s, imap, tacho_name)
         chans = [src.channel(sp.source) for sp in specs]
+        if imap.balance is not None:
+            lost = [t for t in imap.balance["transducers"] if t not in {sp.name for sp in specs}]
+            if lost:
+                raise InputError(f"map {imap.path}: [balance] transducer(s) {', '.join(lost)} "
+                                 "are not among the channels imported", path)
         for tb in {tch.timebase, *(c.timebase for c in chans)}:
             src.scan_times(tb)
         az = _azimuth(src, tch, chans, opts, imap)
         f = 1.0 / az.revs.period
         rotor = {**DEFAULT_ROTOR, **imap.rotor}
+        if s.rotor_hz is not None:
+            rotor["nominal_hz"] = float(s.rotor_hz)
+        band = _rotor_band(s, imap, rotor)
+        rates = [(c.name, src.timebases[c.timebase].rate_hz) for c in (tch, *chans)]
+        check_rotor_tacho(tch.name, path, f, az.revs.interpolated, band, opts.N,
+                          min(((n, r) for n, r in rates if r), key=lambda x: x[1],
+                              default=(tch.name, np.inf)),
+                          int(rotor["blades"]) + 1)
         rotor.setdefault("nominal_hz", float(np.round(np.median(f), 3)))
         status = _status(az.revs, f, rotor)
         bls = _band_limits(src, chans, opts.S, f)
         warnings = _warnings(chans, bls, az, opts.S, f)
+        if s.channels is None and imap.channels is None and src.others:
+            warnings.append(f"{len(src.others)} channel(s) left out, not numeric: "
+                            + ", ".join(f"{c.name} ({c.kind})" for c in src.others))
         scaling = _scaling(src, chans, specs)
         t_ref = src.time_span(tch.timebase)[0]
         sha = digest.result()
         header = _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor,
-                         controls, warnings, sha, t_ref)
+                         controls, warnings, sha, t_ref, band)
         overrange = _write(out_path, header, src, az, chans, specs, bls, scaling, status,
                            t_ref, opts.S, max(1, int(s.revs_per_chunk)))
         fmt = src.format
@@ -341,16 +380,16 @@ def _checked_controls(s: ImportSettings, imap: ImportMap) -> dict:
 def _azimuth(src, tch, chans, opts: _TachoOptions, imap: ImportMap) -> _Azimuth:
     """Tacho levels, pulses, their clean-up, the azimuth and the whole revolutions."""
     path, name = src.path, tch.name
-    lo, hi = tacho_levels(src, tch)
+    levels = tacho_levels(src, tch)
+    lo, hi = levels.low, levels.high
     if not hi > lo:
         raise InputError(f"tacho channel {name} is flat ({lo:g}): no pulses", path)
     level = 0.5 * (lo + hi) if opts.level is None else opts.level
     if not lo < level < hi:
         raise InputError(f"tacho level {level:g} is outside the tacho's range "
                          f"{lo:g}..{hi:g} {tch.unit}: no pulses", path)
-    # The Schmitt band must lie inside the swing, or a level set near one rail would
-    # never see the signal leave the band on that side.
-    hyst = min(HYSTERESIS_FRACTION * (hi - lo), 0.5 * (level - lo), 0.5 * (hi - level))
+    check_noise_floor(levels, name, tch.unit, path)
+    hyst = hysteresis(levels, level)
     train = clean_pulses(detect_pulses(src, tch, level, hyst, opts.edge), path, name)
     amap = AzimuthMap(train, opts.N, opts.A)
     spans = [src.time_span(c.timebase) for c in chans]
@@ -370,9 +409,21 @@ def _azimuth(src, tch, chans, opts: _TachoOptions, imap: ImportMap) -> _Azimuth:
             raise InputError(f"tacho channel {name}: every revolution is longer than 4.29 s "
                              "(the format's period_ns limit)", path)
     pulses = {"detected": train.detected, "missing": train.missing, "extra": train.extra,
-              "level": level, "hysteresis": hyst, "low": lo, "high": hi}
+              "level": level, "hysteresis": hyst, "low": lo, "high": hi,
+              "noise_rms": levels.noise_rms}
     return _Azimuth(tacho=name, train=train, amap=amap, revs=revs, too_long=int(too_long.sum()),
                     pulses=pulses)
+
+
+def _rotor_band(s: ImportSettings, imap: ImportMap, rotor: dict) -> RotorBand:
+    """The band the tacho's median speed must lie in: the nominal speed (``--rotor-hz``,
+    else the map's) +- the header's tolerance, else :data:`DEFAULT_ROTOR_BAND_HZ`."""
+    tol = float(rotor["speed_tolerance"])
+    if s.rotor_hz is not None:
+        return RotorBand.around(float(s.rotor_hz), tol, "--rotor-hz")
+    if "nominal_hz" in imap.rotor:
+        return RotorBand.around(float(imap.rotor["nominal_hz"]), tol, "map")
+    return RotorBand(*DEFAULT_ROTOR_BAND_HZ, source="default")
 
 
 def _status(revs, f: np.ndarray, rotor: dict) -> np.ndarray:
@@ -396,9 +447,14 @@ def _band_limits(src, chans, S: int, f: np.ndarray) -> list:
 
 
 def _warnings(chans, bls, az: _Azimuth, S: int, f: np.ndarray) -> list[str]:
-    out = [f"channel {c.name} sampled at {bl.source_rate_hz:g} Hz, below S*f = "
-           f"{S * f.max():.0f} Hz: harmonics above {bl.highest_harmonic}/rev are "
-           "interpolated, not measured" for c, bl in zip(chans, bls) if bl.below_output_rate]
+    # one line per source rate, naming every channel it applies to
+    below: dict = {}
+    for c, bl in zip(chans, bls):
+        if bl.below_output_rate:
+            below.setdefault((bl.source_rate_hz, bl.highest_harmonic), []).append(c.name)
+    out = [f"{'channel' if len(names) == 1 else 'channels'} {', '.join(names)} sampled at "
+           f"{rate:g} Hz, below S*f = {S * f.max():.0f} Hz: harmonics above {top}/rev are "
+           "interpolated, not measured" for (rate, top), names in below.items()]
     if az.too_long:
         out.append(f"{az.too_long} revolution(s) longer than 4.29 s (below 0.23 Hz) left out: "
                    "period_ns cannot hold them")
@@ -428,7 +484,7 @@ def _scaling(src, chans, specs) -> _Scaling:
 
 
 def _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor, controls,
-            warnings, sha, t_ref) -> dict:
+            warnings, sha, t_ref, band: RotorBand) -> dict:
     header = {
         "format": "tedas-like", "version": 1, "samples_per_rev": opts.S,
         "start_utc": _start_utc(src.start_utc, imap, t_ref, path),
@@ -456,8 +512,14 @@ def _header(src, path, s, imap, opts, az, specs, chans, bls, scaling, rotor, con
                      "map": Path(imap.path).name if imap.path else None,
                      "map_sha256": file_sha256(imap.path) if imap.path else None,
                      "time_column": s.time_column, "sample_rate": s.sample_rate,
-                     "nominal_hz_from": ("map" if "nominal_hz" in imap.rotor
-                                         else "median measured speed")},
+                     "csv": getattr(src, "dialect", None),
+                     "rotor_hz": s.rotor_hz,
+                     "nominal_hz_from": ("--rotor-hz" if s.rotor_hz is not None
+                                         else "map" if "nominal_hz" in imap.rotor
+                                         else "median measured speed"),
+                     "rotor_band_hz": [band.lo_hz, band.hi_hz],
+                     "rotor_band_from": band.source},
+        "tacho": {"low": p["low"], "high": p["high"], "noise_rms": p["noise_rms"]},
         "pulses": {k: p[k] for k in ("detected", "missing", "extra")},
         "band_limit": {sp.name: bl.to_json() for sp, bl in zip(specs, bls)},
         "warnings": warnings,
@@ -489,16 +551,27 @@ def _write(out_path, header, src, az: _Azimuth, chans, specs, bls, scaling: _Sca
 
     revs = az.revs
     overrange = 0
-    with TdxWriter(out_path, header) as w:
+
+    def channel_counts(i, window, tq, counts):
+        v, over = resample_window(window, tq, bls[i], specs[i].full_scale)
+        counts[:, :, i] = _to_counts(v, specs[i], scaling.offset[i], scaling.scale[i],
+                                     over).reshape(counts.shape[:2])
+
+    # The file is read in this thread only (readers and their cache are not shared across
+    # threads); the filter and interpolation of each channel run in workers, since
+    # pocketfft and np.interp release the GIL: on two cores the import's largest cost
+    # beyond the read is halved.
+    with TdxWriter(out_path, header) as w, \
+            ThreadPoolExecutor(max_workers=_WORKERS, thread_name_prefix="hhcctl-resample") as pool:
         for r0 in range(0, len(revs), n_chunk):
             sl = slice(r0, r0 + n_chunk)
             k = revs.k[sl]
             tq = az.amap.sample_times(k, S).ravel()
             counts = np.empty((len(k), S, len(chans)), np.int16)
-            for i, (c, sp, bl) in enumerate(zip(chans, specs, bls)):
-                v, over = resample_channel(src, c, tq, bl, sp.full_scale)
-                counts[:, :, i] = _to_counts(v, sp, scaling.offset[i], scaling.scale[i],
-                                             over).reshape(len(k), S)
+            jobs = [pool.submit(channel_counts, i, read_window(src, c, tq, bls[i]), tq, counts)
+                    for i, c in enumerate(chans)]
+            for job in jobs:
+                job.result()
             overrange += int(((counts == 32767) | (counts == -32768)).any(axis=(1, 2)).sum())
             w.write(counts, rev_index=(k - revs.k[0]).astype(np.int64),
                     t_pulse_ns=np.rint((revs.t_start[sl] - t_ref) * 1e9).astype(np.int64),

@@ -87,7 +87,8 @@ def _describe(entry: dict) -> str:
     if event == "guard":
         return f"guard after step {entry.get('step')}: {(entry.get('decision') or {}).get('reason', '')}"
     parts = [f"{k}={v}" for k, v in sorted(entry.items())
-             if k not in ("event", "time_utc") and isinstance(v, (str, int, float, bool))
+             if k not in ("event", "time_utc", "prev", "chain")
+             and isinstance(v, (str, int, float, bool))
              and not (isinstance(v, str) and len(v) > 80)]
     return f"{event}: {' '.join(parts)}" if parts else str(event)
 
