@@ -73,7 +73,7 @@ def run(mode: str, steps: int, pause_s: float, seed: int) -> dict:
                     client.wait_for(lambda r: r.channels, 30)
             t0 = time.monotonic()
             settings = LoopSettings(rig=rig.rig_address, key=str(key), mode="tracking",
-                                    limit=0.3, workdir=str(wd), ident_points=4, steps=steps,
+                                    limit=0.3, workdir=str(wd), ident_points=6, steps=steps,
                                     auto_approve=True, revs=32, seed=seed,
                                     update_tmatrix=False, thrust_compensation=True)
             run_loop(settings, on_journal=listener)

@@ -240,7 +240,7 @@ def rig_plain(tmp_path_factory):
 
 def _loop_args(udp, key, wd, live="0"):
     return ["loop", "--rig", udp, "--key", str(key), "--mode", "tracking", "--limit", "0.3",
-            "--ident-points", "4", "--steps", "1", "--revs", "16", "--auto-approve",
+            "--ident-points", "6", "--steps", "1", "--revs", "16", "--auto-approve",
             "--no-update-t", "--workdir", str(wd), "--seed", "3", "--live", live]
 
 
