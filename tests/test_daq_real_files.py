@@ -50,7 +50,7 @@ def test_a_tacho_that_never_fired_is_refused_as_noise(tmp_path):
     out = tmp_path / "o.tdx"
     line = refused(run("import", src, "--tacho", "dead", "-o", out), out,
                    "dead.mf4", "'dead'", "noise rms apart", "inspect")
-    assert "at least 25" in line
+    assert "at least 15" in line
 
 
 def test_a_50khz_noise_channel_is_refused_as_noise(tmp_path):

@@ -58,3 +58,67 @@ def test_clean_pulses_counts_through_dropouts_and_drops_a_glitch():
     assert len(train.suspect) == 3
     with pytest.raises(InputError, match="1 pulse"):
         clean_pulses(t[:1], "f", "tacho")
+
+
+class _OneBlock:
+    """The part of a TimeSource that tacho_levels uses: one block of samples."""
+
+    path = "f"
+
+    def __init__(self, v):
+        self.v = v
+
+    def n_blocks(self, tb):
+        return 1
+
+    def block_values(self, ch, k):
+        return self.v
+
+
+class _Ch:
+    name, timebase = "tacho", 0
+
+
+def test_noise_estimate_ignores_the_pulses_and_a_slow_sine():
+    from hhcctl.formats.daq.tacho import check_noise_floor, tacho_levels
+    rng = np.random.default_rng(1)
+    n = 200_000
+    t = np.arange(n) / 2e4
+    sigma = 0.3
+    pulses = 5.0 * ((t * 17.5) % 1 < 0.05) + rng.normal(0, sigma, n)
+    lv = tacho_levels(_OneBlock(pulses), _Ch())
+    # the median of |second differences| of Gaussian noise: relative spread about
+    # 1.2 / sqrt(131072) = 0.3 %; the pulses' edges (0.05 % of the differences) move it less
+    assert abs(lv.noise_rms / sigma - 1) < 0.02
+    check_noise_floor(lv, "tacho", "V", "f")  # 5 V over 0.3 V rms: a tacho
+    sine = np.sin(2 * np.pi * 17.5 * t)  # no noise at all: only its curvature
+    assert tacho_levels(_OneBlock(sine), _Ch()).noise_rms < 1e-3
+    noise = tacho_levels(_OneBlock(rng.normal(0, sigma, n)), _Ch())
+    with pytest.raises(InputError, match="noise rms apart"):
+        check_noise_floor(noise, "tacho", "V", "f")
+
+
+def test_rotor_checks_band_samples_and_regularity():
+    from hhcctl.formats.daq.tacho import RotorBand, check_rotor_tacho
+    f = np.full(100, 17.5)
+    ok = np.zeros(100, bool)
+    band = RotorBand.around(17.5, 0.01, "map")
+    check_rotor_tacho("t", "f", f, ok, band, 1, ("ai0", 20000.0), 5)
+    with pytest.raises(InputError, match="try --pulses-per-rev 2"):
+        check_rotor_tacho("t", "f", 2 * f, ok, band, 1, ("ai0", 20000.0), 5)
+    with pytest.raises(InputError, match="--rotor-hz"):
+        check_rotor_tacho("t", "f", 1.1 * f, ok, band, 1, ("ai0", 20000.0), 5)
+    # 12 samples per revolution are needed for 5/rev (5 / 0.45 = 11.1): 11.4 is refused
+    with pytest.raises(InputError, match="need at least 12"):
+        check_rotor_tacho("t", "f", f, ok, band, 1, ("ai0", 200.0), 5)
+    check_rotor_tacho("t", "f", f, ok, band, 1, ("ai0", 12 * 17.5), 5)
+    bad = ok.copy()
+    bad[:26] = True
+    with pytest.raises(InputError, match="26% of 100"):
+        check_rotor_tacho("t", "f", f, bad, band, 1, ("ai0", 20000.0), 5)
+    jumpy = f.copy()
+    jumpy[::2] *= 0.5  # every other period doubled: half the pulses missed
+    wide = RotorBand(0.5, 100.0, "default")
+    with pytest.raises(InputError, match="change speed by more than 20%"):
+        check_rotor_tacho("t", "f", jumpy, ok, wide, 1, ("ai0", 20000.0), 5)
+    assert "default band" in wide.describe() and "map rotor.nominal_hz 17.5" in band.describe()

@@ -34,9 +34,11 @@ HYSTERESIS_FRACTION = 0.1
 HYSTERESIS_NOISE_SIGMAS = 4.0
 #: A tacho's low and high levels (0.1 and 99.9 percentiles) must lie at least this many
 #: noise rms apart. Gaussian noise alone spans 6.2 rms between those percentiles; a pulse
-#: of swing A adds A, and the Schmitt band of +-4 rms needs A > 2 x (4 + 4) rms with a
-#: plateau's own +-4 rms kept clear of it: 16 + 6.2, rounded up.
-MIN_SWING_NOISE_RMS = 25.0
+#: of swing A spans about A + 5.5 rms. A false pulse needs the noise to carry the signal
+#: across the whole Schmitt band (A/2 + 4 rms from a plateau) and a missed one needs the
+#: pulse's plateau to stay below the band's far edge, so from A = 9-10 rms a pulse train
+#: is counted without either: 15, well over twice what noise alone gives.
+MIN_SWING_NOISE_RMS = 15.0
 #: Rotor speeds a tacho may show when neither the map nor ``--rotor-hz`` gives a nominal:
 #: full-scale main rotors turn at 3-7 Hz (Bo105 7.0 Hz, CH-53 3.1 Hz), model rotors at
 #: 10-40 Hz (the DLR Bo105 model 17.5 Hz), tail rotors up to about 50 Hz; the format's
