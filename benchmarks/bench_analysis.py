@@ -11,7 +11,8 @@ machine may be loaded; the ratios are what the issues ask for):
    physical samples (:func:`block_coefficients`, the previous implementation's method),
    largest difference in N. Goal: <= 1e-6 N.
 3. **Cost slopes** (issue 26): analysis time against channels, harmonics and revolutions
-   (each doubled from a base), as the log-log slope (1 = linear).
+   (each doubled or quadrupled from a base), as the log-log slope over the range and over
+   the last step (1 = linear; below 1 where fixed costs still weigh).
 4. **Text vs JSON** (issue 26): ``hhcctl analyze --hub --signals <all 8> --harmonics
    0-1023`` of the sample recording (13 signals), text against ``--json``, fresh
    processes, interleaved. Goal: within 1.5x.
@@ -102,21 +103,29 @@ def throughput(d: Path, revs: int, repeats: int) -> dict:
 
 def slopes(d: Path, repeats: int) -> dict:
     out = {}
-    base_r, base_c, base_k = 128, 4, 6
+    base_r, base_c, base_k = 500, 4, 6
 
     def timed(revs, channels, k):
         p = d / f"s{revs}_{channels}.tdx"
         if not p.exists():
             _write_synthetic(p, revs, channels)
-        t, _ = median_time(lambda: analyze(str(p), harmonics=range(k)), repeats)
-        return t
+        # the fastest of the repeats: on a shared machine the load only ever adds time
+        times = []
+        for _ in range(max(3, repeats)):
+            t0 = time.perf_counter()
+            analyze(str(p), harmonics=range(k))
+            times.append(time.perf_counter() - t0)
+        return min(times)
     for name, sizes, fn in (
             ("revolutions", [base_r, 2 * base_r, 4 * base_r], lambda n: timed(n, base_c, base_k)),
             ("channels", [base_c, 2 * base_c, 4 * base_c], lambda n: timed(base_r, n, base_k)),
             ("harmonics", [base_k, 4 * base_k, 16 * base_k, 64 * base_k],
              lambda n: timed(base_r, base_c, n))):
         times = [fn(n) for n in sizes]
-        out[name] = {"sizes": sizes, "seconds": times, "slope": _slope(sizes, times)}
+        # over the whole range (fixed costs such as the known-line tests pull it below 1)
+        # and over the last doubling (or quadrupling), where the growing part dominates
+        out[name] = {"sizes": sizes, "seconds": times, "slope": _slope(sizes, times),
+                     "slope_last": _slope(sizes[-2:], times[-2:])}
     return out
 
 
@@ -191,7 +200,7 @@ def main() -> None:
         print("cost slopes (log-log; 1 = linear):")
         for name, v in out["slopes"].items():
             pts = ", ".join(f"{n}: {s * 1e3:.0f} ms" for n, s in zip(v["sizes"], v["seconds"]))
-            print(f"  {name:12s} {v['slope']:5.2f}   ({pts})")
+            print(f"  {name:12s} {v['slope']:5.2f}, last step {v['slope_last']:5.2f}   ({pts})")
     if "text_vs_json" in out:
         v = out["text_vs_json"]
         print(f"analyze --hub --harmonics 0-1023 (13 signals): text {v['text_s']:.2f} s, "
