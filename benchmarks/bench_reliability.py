@@ -19,7 +19,13 @@ Everything runs on 127.0.0.1 against emulated rigs this script starts and stops:
    (SIGSTOP) and at ``--speed 0.05``, against the timeout;
 6. restarts: frames captured before a restart, replayed after it: refused / tried;
 7. the CLI fuzz of ``tests/test_cli_bad_input.py``: cases, exit codes, hangs,
-   partial files (the test asserts; here the figures are printed).
+   partial files (the test asserts; here the figures are printed);
+8. resume faults (issue 26): ``hhcctl loop`` killed with SIGKILL right after step 1's
+   push and in the middle of identification, the rig zeroed by its watchdog, then
+   ``loop --resume`` (held: every booked recording carries its point's controls); the
+   journal and run file damaged every way of ``tests/test_loop_resume.py`` (held: refused
+   in one line naming the line or file, nothing in the folder changed); a resume with
+   another key (held: one line, nothing journaled). Printed as cases / held / broke.
 
 The machine may be shared: every timing has its baseline from the same run.
 
@@ -357,13 +363,72 @@ def cli_fuzz(n: int) -> dict:
     return figures
 
 
+def resume_faults() -> dict:
+    """Area 8: the probe's resume faults, cases / held / broke (the cases and their checks
+    are those of ``tests/test_loop_resume.py``)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import test_loop_resume as T
+
+    broke: dict = {}
+    held = 0
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        keyfile = d / "rig.key"
+        generate_key(keyfile)
+        with start_in_thread("paper-hover-tracking", keyfile, speed=1000, seed=5,
+                             export_dir=d / "export",
+                             limits=RigLimits(watchdog_s=T.WATCHDOG_S)) as rig:
+            kills = {"kill_after_push": ("step-01", lambda ev: any(
+                         e["event"] == "pushed" and e.get("step") == 1 for e in ev), ()),
+                     "kill_mid_identification": ("ident-03", lambda ev: sum(
+                         e["event"] == "recording" for e in ev) == 3, ("--steps", "0"))}
+            for name, (hang, when, extra) in kills.items():
+                try:
+                    T.kill_when(rig, keyfile, d / name, hang, when, extra)
+                    T.resume(rig, keyfile, d / name)
+                    bad = T.off_their_controls(d / name)
+                except Exception as exc:  # a case that breaks is counted, not fatal
+                    bad = [f"{type(exc).__name__}: {exc}"]
+                if bad:
+                    broke[name] = str(bad)[:300]
+                else:
+                    held += 1
+            T.crash_at_the_first_proposal(rig, keyfile, d / "run")
+            n = len(T._lines(d / "run"))
+            for name, (how, words) in T.tamper_cases(n).items():
+                why = T.tampered_resume(d / "run", d / name, keyfile, how, words)
+                if why:
+                    broke[name] = why[:300]
+                else:
+                    held += 1
+            other = d / "other.key"
+            generate_key(other)
+            lines = T._lines(d / "run")
+            code, out = T.resume_cli(other, d / "run")
+            if code == 2 and len(out.splitlines()) == 1 and T._lines(d / "run") == lines:
+                held += 1
+            else:
+                broke["another_key"] = f"exit {code}: {out}"[:300]
+    cases = held + len(broke)
+    return {"cases": cases, "held": held, "broke": len(broke), "broken": broke,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--kills", type=int, default=None)
     ap.add_argument("--fuzz", type=int, default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--only", choices=["resume_faults"], default=None,
+                    help="run one area only")
     args = ap.parse_args()
+    if args.only == "resume_faults":
+        res = resume_faults()
+        print(f"resume faults: cases {res['cases']} / held {res['held']} / broke {res['broke']}")
+        print(json.dumps({"resume_faults": res}), flush=True)
+        return
     quick = args.quick
     with tempfile.TemporaryDirectory() as d:
         keyfile = str(generate_key(Path(d) / "rig.key"))
@@ -383,6 +448,9 @@ def main() -> None:
         print(json.dumps({"restarts": res["restarts"]}), flush=True)
     res["cli_fuzz"] = cli_fuzz(args.fuzz or (200 if quick else 2000))
     print(json.dumps({"cli_fuzz": res["cli_fuzz"]}), flush=True)
+    res["resume_faults"] = resume_faults()
+    r = res["resume_faults"]
+    print(f"resume faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}", flush=True)
     res["machine"]["loadavg_end"] = os.getloadavg()
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))

@@ -77,25 +77,38 @@ class IdentificationPoint:
 def _load_points(files, mode, signals, harmonics, hub, rows, settle="auto"):
     from hhcctl.pipelines.analysis import analyze
 
-    points = []
-    for f in files:
-        # hub loads among the signals resolve by name
-        res = analyze(f, harmonics=tuple(harmonics), signals=list(signals), settle=settle)
-        n_b = None
-        gamma = gamma_from_controls(res.controls, mode, str(f), n_b)
-        reason = "" if res.steady else "not steady: " + "; ".join(res.unsteady())
-        points.append(IdentificationPoint(
-            file=str(f), sha256=file_sha256(f), start_utc=str(res.start_utc),
-            t_pulse_ns=int(res.first_t_pulse_ns), gamma=gamma, F=res.vector(rows),
-            variance=res.variance(rows), steady=bool(res.steady), reason=reason,
-            controls=res.controls, test_point=res.test_point, units=res.units,
-            rotor_hz=float(res.rotor_hz), settling=int(res.settling),
-            revolutions=int(res.revolutions_used),
-            ess_min=float(np.nanmin(res.ess)) if res.ess is not None and res.ess.size else float("nan"),
-            interference=list(res.interference), line_tests=list(res.line_tests)))
+    # hub loads among the signals resolve by name
+    points = [identification_point(analyze(f, harmonics=tuple(harmonics), signals=list(signals),
+                                           settle=settle), f, mode, rows) for f in files]
     # recording time: ISO 8601 UTC strings sort chronologically when normalised
     points.sort(key=_time_order)
     return points
+
+
+def identification_point(res, path, mode: str, rows) -> IdentificationPoint:
+    """The identification point of a recording from its analysis (no second analysis).
+
+    Parameters
+    ----------
+    res : AnalysisResult
+        The recording's analysis, covering ``rows``; its steady verdict is the point's.
+    path : str or Path
+        The recording (its sha256 is taken here).
+    mode : {"tracking", "hhc"}
+    rows : list of str
+        Row labels (``"Z1.1c"``, ...).
+    """
+    gamma = gamma_from_controls(res.controls, mode, str(path), None)
+    reason = "" if res.steady else "not steady: " + "; ".join(res.unsteady())
+    return IdentificationPoint(
+        file=str(path), sha256=file_sha256(path), start_utc=str(res.start_utc),
+        t_pulse_ns=int(res.first_t_pulse_ns), gamma=gamma, F=res.vector(rows),
+        variance=res.variance(rows), steady=bool(res.steady), reason=reason,
+        controls=res.controls, test_point=res.test_point, units=res.units,
+        rotor_hz=float(res.rotor_hz), settling=int(res.settling),
+        revolutions=int(res.revolutions_used),
+        ess_min=float(np.nanmin(res.ess)) if res.ess is not None and res.ess.size else float("nan"),
+        interference=list(res.interference), line_tests=list(res.line_tests))
 
 
 def _time_order(p: IdentificationPoint):

@@ -463,7 +463,7 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
             min_adjust: float | None = None, solver: str | None = None,
             w_F=None, w_gamma=None, w_dgamma=None, defaults: dict | None = None,
             allow_unsteady: bool = False, settle="auto", rank_snr: float | None = None,
-            step_gain: float = 1.0) -> Proposal:
+            step_gain: float = 1.0, measured=None) -> Proposal:
     """The next control vector from a T file and the current recording.
 
     Parameters
@@ -494,6 +494,10 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         ``step_gain * F_k`` (it aims to remove that fraction of the loads; limits and
         weights unchanged, the answer verified as always). The prediction is then
         ``F_k + T dgamma``.
+    measured : AnalysisResult, optional
+        The recording's analysis already made (the loop's one measured point, covering
+        T's rows): its coefficients and steady verdict are used, the recording is not
+        analysed again (``settle`` is then the analysis's).
 
     Returns
     -------
@@ -520,8 +524,8 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
     tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
     # Exactly T's signals (hub loads among them resolve by name): the steady verdict must
     # not hinge on a load the controller does not use.
-    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals),
-                  settle=settle)
+    res = measured if measured is not None else analyze(
+        recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals), settle=settle)
     if not res.steady and not allow_unsteady:
         raise RefusedError("current recording is not steady: " + "; ".join(res.unsteady()),
                            str(recording))
@@ -586,7 +590,7 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
 
 def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
                     loads_at_target: dict | None = None, constraint: str = "l1",
-                    thrust_compensation: bool = False) -> Proposal:
+                    thrust_compensation: bool = False, measured=None) -> Proposal:
     """A proposal that goes back to controls already flown (the divergence guard's revert).
 
     It passes through the same approval and push path as a controller proposal; nothing
@@ -608,6 +612,8 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
         ``label -> value`` measured at ``gamma_to``.
     constraint : str
     thrust_compensation : bool
+    measured : AnalysisResult, optional
+        The recording's analysis already made (covering T's rows); not analysed again.
     """
     import datetime as dt
 
@@ -616,7 +622,8 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
-    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals))
+    res = measured if measured is not None else analyze(
+        recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals))
     F = res.vector(tm.rows)
     labels = tm.control_labels
     gamma_prev = gamma_from_controls(res.controls, tm.mode, str(recording))

@@ -35,9 +35,19 @@ def _events(wd):
     return [e["event"] for e in read_journal(Path(wd) / "journal.jsonl")]
 
 
-def test_demo_reaches_the_papers_reduction(tmp_path):
+def test_demo_reaches_the_papers_reduction(tmp_path, monkeypatch):
+    import hhcctl.pipelines.analysis as analysis
+
+    analysed = []
+    real = analysis.analyze
+    monkeypatch.setattr(analysis, "analyze",
+                        lambda source, *a, **kw: analysed.append(source) or real(source, *a, **kw))
     r = CliRunner().invoke(cli, ["demo", "--workdir", str(tmp_path / "demo"), "--no-plots"])
     assert r.exit_code == 0, r.output
+    # one measured point per recording: identify, solve, the guard, the T update, the
+    # journal and the noise-floor check read the one analysis (issue 20, item 3)
+    recordings = sorted((tmp_path / "demo" / "recordings").glob("*.tdx"))
+    assert len(analysed) == len(recordings) > 11      # baseline, ten points, steps
     assert "REACHED" in r.output and "NOT REACHED" not in r.output
     wd = tmp_path / "demo"
     for name in ("T.json", "journal.jsonl", "push-journal.jsonl", "run.json", "schedule.json",

@@ -72,7 +72,7 @@ def _wait(pred, timeout_s, what):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _kill_when(rig, key, wd, hang_at, journaled, extra=()):
+def kill_when(rig, key, wd, hang_at, journaled, extra=()):
     """Run the probe's loop command, SIGKILL it once ``journaled(entries)`` holds, and wait
     until the rig's watchdog has zeroed the rig."""
     cmd = [sys.executable, "-c", _CHILD, hang_at, "loop", "--rig", rig.rig_address, "--key",
@@ -90,6 +90,8 @@ def _kill_when(rig, key, wd, hang_at, journaled, extra=()):
                 return None
         _wait(ready, 240, "the loop to reach the crash point")
         time.sleep(0.2)                      # the hung recording has started
+        with RigClient(rig.rig_address, load_key(key)) as c:
+            trips = c.status().raw["watchdog"]["trips"]
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
@@ -97,14 +99,34 @@ def _kill_when(rig, key, wd, hang_at, journaled, extra=()):
             proc.kill()
             proc.wait(10)
     with RigClient(rig.rig_address, load_key(key)) as c:
-        st = _wait(lambda: (lambda s: s if s["watchdog"]["trips"] >= 1 and not s["ramping"]
+        st = _wait(lambda: (lambda s: s if s["watchdog"]["trips"] > trips and not s["ramping"]
                             else None)(c.status().raw), WATCHDOG_S + 10, "the watchdog's zeroing")
-    assert st["controls"]["offsets_deg"] == pytest.approx([0.0] * 4, abs=1e-9)
+    if st["controls"]["offsets_deg"] != pytest.approx([0.0] * 4, abs=1e-9):
+        raise AssertionError(f"the watchdog left {st['controls']['offsets_deg']}")
 
 
-def _resume(rig, key, wd):
+def resume(rig, key, wd):
     return run_loop(LoopSettings(rig=rig.rig_address, key=str(key), mode="tracking", limit=0.3,
                                  workdir=str(wd)), resume=True, confirm=lambda p, st: True)
+
+
+def off_their_controls(wd) -> list:
+    """Booked recordings whose header controls are not their point's (proposal for a step
+    or a revert, schedule for an identification point, zero for the baseline)."""
+    ev = _journal(wd)
+    sched = next(e for e in ev if e["event"] == "schedule")["points_deg"]
+    bad = []
+    for e in (e for e in ev if e["event"] == "recording"):
+        k = int(e["index"])
+        if e["phase"] in ("step", "revert"):
+            want = Proposal.load(wd / "proposals" / f"{e['phase']}-{k:02d}.json",
+                                 check_files=False).gamma_deg
+        else:
+            want = sched[k - 1] if e["phase"] == "ident" else [0.0] * 4
+        header = open_recording(wd / e["path"]).controls["offsets_deg"]
+        if header != pytest.approx(want, abs=1e-9) or e["controls"]["offsets_deg"] != header:
+            bad.append((e["phase"], k, header, want))
+    return bad
 
 
 def test_killed_after_a_push_the_resume_records_the_step_at_its_proposal(rig, tmp_path):
@@ -112,76 +134,60 @@ def test_killed_after_a_push_the_resume_records_the_step_at_its_proposal(rig, tm
     ``loop --resume``: the step is recorded at its proposal's controls, not at zero."""
     handle, key = rig
     wd = tmp_path / "w"
-    _kill_when(handle, key, wd, "step-01",
-               lambda ev: any(e["event"] == "pushed" and e.get("step") == 1 for e in ev))
-    res = _resume(handle, key, wd)
+    kill_when(handle, key, wd, "step-01",
+              lambda ev: any(e["event"] == "pushed" and e.get("step") == 1 for e in ev))
+    res = resume(handle, key, wd)
     assert res.stop_reason in ("steps", "target"), res.message
     ev = _journal(wd)
     again = [e for e in ev if e["event"] == "reapply"]
     assert [(e["phase"], e["index"]) for e in again] == [("step", 1)]
     assert again[0]["found_deg"] == pytest.approx([0.0] * 4, abs=1e-9)
     assert again[0]["command_id"].endswith("step-01-re1")
-    # every step's recording carries its proposal's controls, header and journal alike
-    for e in (e for e in ev if e["event"] == "recording" and e["phase"] == "step"):
-        k = int(e["index"])
-        prop = Proposal.load(wd / "proposals" / f"step-{k:02d}.json", check_files=False)
-        header = open_recording(wd / e["path"]).controls["offsets_deg"]
-        assert header == pytest.approx(prop.gamma_deg, abs=1e-9), k
-        assert e["controls"]["offsets_deg"] == pytest.approx(prop.gamma_deg, abs=1e-9), k
+    # every recording carries its point's controls, header and journal alike
+    assert any(e["event"] == "recording" and e["phase"] == "step" for e in ev)
+    assert off_their_controls(wd) == []
 
 
 def test_killed_mid_identification_the_point_is_recorded_at_its_schedule(rig, tmp_path):
     handle, key = rig
     wd = tmp_path / "w"
-    _kill_when(handle, key, wd, "ident-03",
-               lambda ev: sum(e["event"] == "recording" for e in ev) == 3,
-               extra=("--steps", "0"))
-    res = _resume(handle, key, wd)
+    kill_when(handle, key, wd, "ident-03",
+              lambda ev: sum(e["event"] == "recording" for e in ev) == 3, extra=("--steps", "0"))
+    res = resume(handle, key, wd)
     assert res.stop_reason == "steps", res.message
     ev = _journal(wd)
-    sched = next(e for e in ev if e["event"] == "schedule")["points_deg"]
     assert [(e["phase"], e["index"]) for e in ev if e["event"] == "reapply"] == [("ident", 3)]
-    for e in (e for e in ev if e["event"] == "recording" and e["phase"] == "ident"):
-        header = open_recording(wd / e["path"]).controls["offsets_deg"]
-        assert header == pytest.approx(sched[int(e["index"]) - 1], abs=1e-9)
+    assert off_their_controls(wd) == []
+
+
+def crash_at_the_first_proposal(handle, key, wd):
+    """A run that died while the operator was asked about step 1 (nothing of it pushed)."""
+    def die(proposal, status):
+        raise KeyboardInterrupt("operator's terminal died")
+
+    try:
+        run_loop(LoopSettings(rig=handle.rig_address, key=str(key), mode="tracking", limit=0.3,
+                              workdir=str(wd), ident_points=6, steps=1, revs=16, seed=3,
+                              floor_z=None), confirm=die)
+    except KeyboardInterrupt:
+        return
+    raise AssertionError("the run did not get to its first proposal")
 
 
 @pytest.fixture
 def crashed(rig, tmp_path):
-    """A run that died while the operator was asked about step 1 (nothing of it pushed)."""
     handle, key = rig
-    wd = tmp_path / "run"
-
-    def die(proposal, status):
-        raise KeyboardInterrupt("operator's terminal died")
-
-    with pytest.raises(KeyboardInterrupt):
-        run_loop(LoopSettings(rig=handle.rig_address, key=str(key), mode="tracking", limit=0.3,
-                              workdir=str(wd), ident_points=6, steps=1, revs=16, seed=3,
-                              floor_z=None), confirm=die)
-    return handle, key, wd
+    crash_at_the_first_proposal(handle, key, tmp_path / "run")
+    return handle, key, tmp_path / "run"
 
 
 def _lines(wd):
     return (wd / "journal.jsonl").read_bytes().splitlines(keepends=True)
 
 
-def _tampered(src, dst, how):
-    shutil.copytree(src, dst)
-    how(dst)
-    return dst
-
-
-def _resume_cli(key, wd):
-    r = CliRunner().invoke(cli, ["loop", "--resume", str(wd), "--key", str(key)])
-    return r.exit_code, r.output.strip()
-
-
-def test_a_tampered_journal_or_run_file_is_refused_naming_the_line(crashed, tmp_path):
-    handle, key, wd = crashed
-    n = len(_lines(wd))
-    assert n > 12
-
+def tamper_cases(n: int) -> dict:
+    """name -> (how to damage a copy of a crashed run's folder, words the one-line refusal
+    holds), for a journal of ``n`` lines (the probe's cases, issue 26)."""
     def rewrite(f):
         return lambda d: (d / "journal.jsonl").write_bytes(b"".join(f(_lines(d))))
 
@@ -203,7 +209,7 @@ def test_a_tampered_journal_or_run_file_is_refused_naming_the_line(crashed, tmp_
             (d / "run.json").write_text(json.dumps(doc))
         return how
 
-    cases = {
+    return {
         "deleted": (rewrite(lambda ls: ls[:5] + ls[6:]), "journal line 6 does not follow"),
         "duplicated": (rewrite(lambda ls: ls[:6] + [ls[5]] + ls[6:]),
                        "journal line 7 does not follow"),
@@ -223,17 +229,40 @@ def test_a_tampered_journal_or_run_file_is_refused_naming_the_line(crashed, tmp_
         "proposal_deleted": (lambda d: (d / "proposals" / "step-01.json").unlink(),
                              "step-01.json: journaled proposal"),
     }
-    for name, (how, words) in cases.items():
-        d = _tampered(wd, tmp_path / name, how)
-        before = {p: file_sha256(p) for p in d.rglob("*") if p.is_file() and p.name != "loop.lock"}
-        code, out = _resume_cli(key, d)
-        assert code == 1, (name, out)
-        assert len(out.splitlines()) == 1 and words in out, (name, out)
-        # nothing was redone over the run's record: no file changed, none added
-        after = {p: file_sha256(p) for p in d.rglob("*") if p.is_file() and p.name != "loop.lock"}
-        assert after == before, name
+
+
+def _files(d):
+    return {p: file_sha256(p) for p in d.rglob("*") if p.is_file() and p.name != "loop.lock"}
+
+
+def resume_cli(key, wd):
+    """``hhcctl loop --resume WD --key KEY``: exit code and output."""
+    r = CliRunner().invoke(cli, ["loop", "--resume", str(wd), "--key", str(key)])
+    return r.exit_code, r.output.strip()
+
+
+def tampered_resume(src, dst, key, how, words) -> str:
+    """Damage a copy of ``src`` and resume it: "" when refused in one line holding
+    ``words`` with nothing in the folder changed, else what went wrong."""
+    shutil.copytree(src, dst)
+    how(dst)
+    before = _files(dst)
+    code, out = resume_cli(key, dst)
+    if code != 1 or len(out.splitlines()) != 1 or words not in out:
+        return f"exit {code}: {out}"
+    if _files(dst) != before:        # nothing redone over the run's record
+        return "files changed"
+    return ""
+
+
+def test_a_tampered_journal_or_run_file_is_refused_naming_the_line(crashed, tmp_path):
+    handle, key, wd = crashed
+    n = len(_lines(wd))
+    assert n > 12
+    for name, (how, words) in tamper_cases(n).items():
+        assert tampered_resume(wd, tmp_path / name, key, how, words) == "", name
     # the untouched run still resumes
-    res = _resume(handle, key, wd)
+    res = resume(handle, key, wd)
     assert res.stop_reason == "steps" and len(res.steps) == 1, res.message
 
 
@@ -244,7 +273,7 @@ def test_resume_with_another_key_sends_nothing_and_claims_no_stop(crashed, tmp_p
     lines = _lines(wd)
     with RigClient(handle.rig_address, load_key(key)) as c:
         seen = c.status().raw["counters"]
-    code, out = _resume_cli(other, wd)
+    code, out = resume_cli(other, wd)
     assert code == 2 and len(out.splitlines()) == 1, out
     assert "not the one the run was started with" in out and "nothing was sent" in out
     assert _lines(wd) == lines                       # no "dynamic inputs stopped" journaled

@@ -27,8 +27,10 @@ The library never prints: progress goes to the ``on_event`` callback, approval t
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -259,6 +261,10 @@ def measure(path, signals, harmonic: int, hub: bool,
             settle="auto") -> tuple[dict, float, float, object]:
     """Amplitudes of the controlled signals, their mean, the mean thrust, the analysis.
 
+    The recording is analysed once (:func:`measured_point`: the controlled signals at
+    orders 0 and ``harmonic``, and Fz where the header has a balance calibration); the
+    figures and the returned result are that one analysis.
+
     Returns
     -------
     amps : dict
@@ -268,17 +274,81 @@ def measure(path, signals, harmonic: int, hub: bool,
         Window mean of Fz (NaN without a balance calibration).
     result : AnalysisResult
     """
+    res = measured_point(path, signals, (0, harmonic), settle=settle, with_thrust=True)
+    return (*_figures(res, signals, harmonic), res)
+
+
+def _figures(res, signals, harmonic: int) -> tuple[dict, float, float]:
+    """Amplitudes, their mean and the mean thrust (NaN without Fz) of a measured point."""
+    amps = {sg: res.amplitude(sg, harmonic) for sg in signals}
+    thrust = res.stats("Fz", 0).c if "Fz" in res.signals and 0 in res.harmonics else float("nan")
+    return amps, float(np.mean(list(amps.values()))), float(thrust)
+
+
+#: Measured points kept, most recently used last (a run reads a few dozen recordings).
+_MEASURED_MAX = 256
+_measured: "OrderedDict[tuple, object]" = OrderedDict()
+
+
+def measured_point(path, signals=(), harmonics=(), *, settle="auto", with_thrust=False):
+    """The one analysis of a recording, made once and read by every consumer of the loop.
+
+    The recording is analysed on the rows asked for the first time it is asked for, and
+    that :class:`~hhcctl.pipelines.analysis.AnalysisResult` (coefficients, steady verdict,
+    settling, interference) is returned to every later caller whose rows it covers: the
+    step's figures and journal entry, identification, the proposal, the T update, the
+    guard and the noise-floor check read the same numbers and the same verdict. Rows it
+    does not cover (a wider T given with ``--tmatrix``) make it analysed again on the
+    union. Keyed by the file's identity (device, inode, size, modification time): a
+    recording is never changed once journaled, and a replaced file is a new key.
+
+    Parameters
+    ----------
+    path : str or Path
+    signals : sequence of str
+    harmonics : sequence of int
+    settle : {"auto", "none"} or int
+        Used when the recording is analysed here (the first caller's setting holds).
+    with_thrust : bool
+        Add Fz (for the mean thrust) where the header has a balance calibration.
+
+    Returns
+    -------
+    AnalysisResult
+    """
     from hhcctl.formats.opening import open_recording
     from hhcctl.pipelines.analysis import analyze
 
+    st = os.stat(path)
+    key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    have = _measured.get(key)
+    want_s, want_h = list(dict.fromkeys(signals)), sorted(set(int(n) for n in harmonics))
+    if have is not None:
+        _measured.move_to_end(key)
+        if set(want_s) <= set(have.signals) and set(want_h) <= set(have.harmonics) and (
+                not with_thrust or have.with_thrust):
+            return have.result
+        want_s = list(dict.fromkeys(list(have.signals) + want_s))
+        want_h = sorted(set(have.harmonics) | set(want_h))
+        settle, with_thrust = have.settle, with_thrust or have.with_thrust
     rec = open_recording(path)
-    sigs = list(signals)
-    with_fz = rec.calibration is not None and "Fz" not in sigs
-    res = analyze(rec, harmonics=sorted({0, harmonic}), signals=sigs + (["Fz"] if with_fz else []),
-                  hub=False, settle=settle)
-    amps = {s: res.amplitude(s, harmonic) for s in sigs}
-    thrust = res.stats("Fz", 0).c if (with_fz or "Fz" in sigs) else float("nan")
-    return amps, float(np.mean(list(amps.values()))), float(thrust), res
+    if with_thrust and rec.calibration is not None and "Fz" not in want_s:
+        want_s.append("Fz")
+    res = analyze(rec, harmonics=want_h or (1,), signals=want_s or None, hub=False,
+                  settle=settle)
+    _measured[key] = _Measured(res, list(res.signals), list(res.harmonics), settle, with_thrust)
+    while len(_measured) > _MEASURED_MAX:
+        _measured.popitem(last=False)
+    return res
+
+
+@dataclass
+class _Measured:
+    result: object
+    signals: list
+    harmonics: list
+    settle: object
+    with_thrust: bool
 
 
 class _Stop(Exception):
@@ -326,6 +396,7 @@ class _Run:
         self.watchdog_trips = None  # the rig's trip count when it was armed
         self.done: dict = {}   # (phase, index) -> journal entry of the recording
         self.events: list = []
+        self._rows = None      # what every recording is analysed on (see point())
 
     # -- journal ----------------------------------------------------------------------
     def log(self, event: str, **fields) -> dict:
@@ -471,6 +542,23 @@ class _Run:
             time.sleep(0.01)
             st = self.client.status().raw
 
+    # -- the one measured point of each recording ------------------------------------
+    def point(self, path):
+        """The recording's one analysis (:func:`measured_point`) on every row the run reads:
+        the controlled signals at orders 0 and n, the rows of a ``--tmatrix`` T, and Fz
+        for the thrust where the header has a balance calibration."""
+        if self._rows is None:
+            sigs, harm = list(self.s.signals), {0, int(self.s.harmonic)}
+            if self.s.tmatrix:
+                from hhcctl.pipelines.tmatrix import TMatrix
+
+                tm = TMatrix.read(self.s.tmatrix)
+                sigs += [g for g in tm.signals if g not in sigs]
+                harm |= set(tm.harmonics)
+            self._rows = (sigs, sorted(harm))
+        return measured_point(path, self._rows[0], self._rows[1], settle=self.s.settle,
+                              with_thrust=True)
+
     # -- the rig state a point is recorded at ------------------------------------------
     def _expected(self, phase: str, index: int, status):
         """The controls point ``(phase, index)`` is recorded at, from the journal.
@@ -575,7 +663,8 @@ class _Run:
                 self.check_supervision(self.client.status().raw)  # aborted by a trip: a fault
                 raise
             self.check_supervision(self.client.status().raw)  # a trip just after it: a fault
-            amps, mean_amp, thrust, res = measure(rr.path, s.signals, s.harmonic, s.hub, s.settle)
+            res = self.point(rr.path)
+            amps, mean_amp, thrust = _figures(res, s.signals, s.harmonic)
             got = _rig_gamma(res.controls, s.mode)
             if not _holds(res.controls, s.mode, gamma, None):
                 self.log("recording_not_booked", phase=phase, index=index,
@@ -584,12 +673,11 @@ class _Run:
                 self.on_event("note", f"{tag}: recorded at {_deg_text(got)}, not the point's "
                                       f"{_deg_text(gamma)}; not booked, recording again")
                 continue
-            doc = res.to_json()
             apath = self.wd / "analysis" / f"{tag}.json"
-            write_json_atomic(apath, doc)
-            # The verdict the controller will apply to this recording: exactly the controlled
-            # signals at the controlled order (the family judged decides the verdict).
-            verdict = _verdict(rr.path, s)
+            write_json_atomic(apath, res.to_json())
+            # The one verdict: the measured point's, which the proposal, identification and
+            # the guard read too (the recording is not analysed again for them).
+            verdict = res
             booked = (out, apath, rr, res, verdict, amps, mean_amp, thrust)
             if verdict.steady and rr.settled:
                 break
@@ -729,9 +817,6 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     lock = RunLock(wd).acquire()
     try:
         s, run_id = _settings_of_run(settings, wd, resume)
-        if resume and not s.auto_approve and confirm is None:
-            raise InputError("this run asks an operator to confirm each push (it was not "
-                             "started with auto_approve): give confirm", str(wd))
         run = _Run(s, run_id, on_event, confirm)
         run.lock = lock
         run.on_progress = on_progress
@@ -818,6 +903,9 @@ def _open(run: _Run, resume: bool) -> None:
         if stop is not None:
             raise InputError(f"this run already ended ({stop.get('reason')}: "
                              f"{stop.get('message', '')})", str(run.wd))
+        if not run.s.auto_approve and run.confirm is None:
+            raise InputError("this run asks an operator to confirm each push (it was not "
+                             "started with auto_approve): give confirm", str(run.wd))
     else:
         from hhcctl.atomic_files import file_sha256
         from hhcctl.hil.keys import key_id
@@ -913,7 +1001,7 @@ def _baseline(run: _Run) -> None:
 def _identification(run: _Run) -> None:
     """Random points within the limits, one recording each, then T."""
     from hhcctl.pipelines.defaults import load_defaults
-    from hhcctl.pipelines.identification import identify
+    from hhcctl.pipelines.identification import identification_point, identify, row_labels
 
     s, wd = run.s, run.wd
     if s.tmatrix:
@@ -932,9 +1020,12 @@ def _identification(run: _Run) -> None:
     if run.find("identified") is None or not tpath.exists():
         files = [wd / run.done[("baseline", 0)]["path"]] + [
             wd / run.done[("ident", k)]["path"] for k in range(1, s.ident_points + 1)]
+        rows = row_labels(s.signals, [s.harmonic])
+        # the recordings' measured points, not a second analysis of each
+        points = [identification_point(run.point(f), f, s.mode, rows) for f in files]
         tm = identify([str(f) for f in files], s.mode, signals=s.signals,
                       harmonics=[s.harmonic], hub=s.hub, method=s.method, settle=s.settle,
-                      defaults=load_defaults(s.config))
+                      defaults=load_defaults(s.config), points=points)
         _, digest = _write_t(run, tm, 0)
         q = tm.quality if hasattr(tm, "quality") else {}
         run.log("identified", tmatrix="T.json", version_file=_t_name(0), sha256=digest,
@@ -960,6 +1051,7 @@ def _steps(run: _Run) -> None:
         # As in the paper: all dynamic inputs back to zero before the controller starts,
         # so the rig applies what the first proposal starts from (the baseline's state).
         run.set_controls([0.0] * len(_gamma_from(baseline["controls"], s.mode)), "zero")
+        run.wait_settled()      # the operator is shown a rig at zero, as the proposal assumes
     guard = _GuardRun(run, baseline) if s.guard else None
     for k in range(k0, s.steps + 1):
         before = current
@@ -1009,7 +1101,8 @@ def _step_proposal(run: _Run, k: int, current: Path, step_gain: float = 1.0) -> 
                        thrust=s.thrust if s.mode == "tracking" else "free",
                        thrust_compensation=s.thrust_compensation, constraint=s.constraint,
                        solver=s.solver, allow_unsteady=not cur_entry.get("steady", True),
-                       settle=s.settle, defaults=load_defaults(s.config), step_gain=step_gain)
+                       settle=s.settle, defaults=load_defaults(s.config), step_gain=step_gain,
+                       measured=run.point(current))
     except RefusedError as exc:
         raise _Stop("refused", f"step {k}: no proposal: {exc}") from None
     prop.write(ppath, key=run.key)
@@ -1155,11 +1248,8 @@ def _start_from_tmatrix(run: _Run) -> None:
 
 
 def _loads(tm, recording: Path) -> np.ndarray:
-    """T's rows measured in a recording."""
-    from hhcctl.pipelines.analysis import analyze
-
-    return analyze(recording, harmonics=tuple(tm.harmonics),
-                   signals=list(tm.signals)).vector(tm.rows)
+    """T's rows measured in a recording (its one measured point)."""
+    return measured_point(recording, tm.signals, tm.harmonics).vector(tm.rows)
 
 
 def _entry_of(run: _Run, recording: Path) -> dict:
@@ -1264,7 +1354,8 @@ def _revert(run: _Run, k: int, decision, current: Path, guard: _GuardRun) -> Pat
         loads = dict(zip(tm.rows, map(float, _loads(tm, wd / guard.best_path))))
         prop = revert_proposal(tcur, current, decision.revert_to, s.limit, reason=decision.reason,
                                loads_at_target=loads, constraint=s.constraint,
-                               thrust_compensation=s.thrust_compensation)
+                               thrust_compensation=s.thrust_compensation,
+                               measured=run.point(current))
         prop.write(rpath, key=run.key)
         run.log("revert_proposal", step=k, path=f"proposals/{rpath.name}",
                 gamma_deg=list(prop.gamma_deg), reason=decision.reason)
@@ -1303,7 +1394,6 @@ def _floor_z(tpath: Path, recording: Path) -> float:
     (recording-to-recording scatter about the fitted model, recirculation included) and
     the measured standard error of the coefficients.
     """
-    from hhcctl.pipelines.analysis import analyze
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = TMatrix.read(tpath)
@@ -1316,8 +1406,7 @@ def _floor_z(tpath: Path, recording: Path) -> float:
     sigma = np.maximum(sigma, [float(floor.get(r, 0.0)) for r in rows])
     if not np.all(sigma > 0):
         return float("inf")
-    F = analyze(recording, harmonics=tuple(tm.harmonics), signals=list(tm.signals),
-                interference=False).vector(rows)
+    F = measured_point(recording, tm.signals, tm.harmonics).vector(rows)
     return float(np.sqrt(np.mean((F / sigma) ** 2)))
 
 
@@ -1358,14 +1447,6 @@ def _result(run: _Run, reason: str, message: str, controls: dict) -> LoopResult:
         baseline_thrust_N=_nan(base.get("thrust_N")), identification=idents,
         tmatrix=str(run.wd / "T.json") if (run.wd / "T.json").exists() else "",
         steps=steps, stop_reason=reason, message=message, final_controls=controls)
-
-
-def _verdict(path, s: LoopSettings):
-    """The steady verdict of a recording as ``propose`` judges it: the controlled signals
-    at the controlled order."""
-    from hhcctl.pipelines.analysis import analyze
-
-    return analyze(path, harmonics=(s.harmonic,), signals=list(s.signals), settle=s.settle)
 
 
 def _nan(v) -> float:
