@@ -11,9 +11,18 @@ response (SLSQP, independent of the project's controller and of identification),
 recordings at that optimum with the same number of revolutions and the same disturbances
 are analysed exactly like the demo's; their mean amplitude is the floor.
 
+Every run also prints where its wall time went (issue 22's goal: ``hhcctl demo`` <= 10 s
+idle in tracking, <= 15 s for ``--hhc``), timed in this process around the functions that
+do the work: ``analysis`` (every ``analyze`` call; one per recording), ``plant`` (building
+the emulated rig: scenario, trim, blade modes), ``waits`` (the loop waiting for the rig:
+recording at the plant's pace, settling after a control change), ``fetch`` (copying
+the recordings over the link), ``plots`` (the plots and the report, with ``--plots``) and
+``other`` (solve, T updates, journal, the rest). The plant's stepping runs in the rig's
+own process, inside ``waits``.
+
 Usage::
 
-    python benchmarks/bench_loop.py [--seeds 3] [--hhc-seeds 1] [--json]
+    python benchmarks/bench_loop.py [--seeds 3] [--hhc-seeds 1] [--plots] [--json]
 """
 
 from __future__ import annotations
@@ -88,10 +97,58 @@ def _floor(kind: str, cfg: dict, x, seeds, tmp: Path) -> float:
     return float(np.mean(amps))
 
 
+class _Split:
+    """Wall time inside the functions that do a demo's work (see the module docstring)."""
+
+    def __init__(self):
+        import hhcctl.hil.client as client
+        import hhcctl.hil.operations as operations
+        import hhcctl.hil.server as server
+        import hhcctl.loop.semi_closed as semi_closed
+        import hhcctl.pipelines.analysis as analysis
+
+        self.t = dict.fromkeys(("analysis", "plant", "waits", "fetch", "plots"), 0.0)
+        self._undo = []
+        self._wrap(analysis, "analyze", "analysis")
+        self._wrap(server, "make_rig", "plant")
+        self._wrap(operations, "record", "waits")
+        self._wrap(semi_closed._Run, "wait_settled", "waits")
+        self._wrap(client.RigClient, "fetch", "fetch", inside="waits")
+        try:
+            import hhcctl.reporting.report as report
+
+            self._wrap(report, "write_report", "plots")
+        except ImportError:  # no matplotlib: no plots to time
+            pass
+
+    def _wrap(self, owner, name, key, inside=None):
+        real = getattr(owner, name)
+
+        def timed(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return real(*a, **kw)
+            finally:
+                dt = time.perf_counter() - t0
+                self.t[key] += dt
+                if inside:        # counted once: fetch is part of record()
+                    self.t[inside] -= dt
+        setattr(owner, name, timed)
+        self._undo.append((owner, name, real))
+
+    def close(self, wall: float) -> dict:
+        for owner, name, real in reversed(self._undo):
+            setattr(owner, name, real)
+        out = {k: round(v, 2) for k, v in self.t.items()}
+        out["other"] = round(wall - sum(self.t.values()), 2)
+        return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3, help="tracking demo runs")
     ap.add_argument("--hhc-seeds", type=int, default=1, help="HHC demo runs")
+    ap.add_argument("--plots", action="store_true", help="draw the plots and the report too")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     from hhcctl.loop.demo import DEMOS, run_demo
@@ -105,9 +162,14 @@ def main() -> None:
             floor = _floor(kind, cfg, x, [9001, 9002, 9003], tmp)
             runs = []
             for seed in range(1, n_seeds + 1):
+                split = _Split()
                 t0 = time.perf_counter()
-                res = run_demo(tmp / f"{kind}-{seed}", hhc=(kind == "hhc"), seed=seed, plots=False)
-                wall = time.perf_counter() - t0
+                try:
+                    res = run_demo(tmp / f"{kind}-{seed}", hhc=(kind == "hhc"), seed=seed,
+                                   plots=args.plots)
+                finally:
+                    wall = time.perf_counter() - t0
+                    split = split.close(wall)
                 loop = res.loop
                 amps = [s.mean_amp for s in loop.steps]
                 to_floor = next((s.step for s in loop.steps if s.mean_amp <= 1.2 * floor), None)
@@ -120,15 +182,20 @@ def main() -> None:
                     "thrust_change_N": loop.steps[-1].thrust_change_N if loop.steps else None,
                     "steps_to_floor": to_floor, "stop": f"{loop.stop_reason}: {loop.message}",
                     "final_offsets_or_hhc_deg": loop.steps[-1].gamma_deg if loop.steps else None,
+                    "split_s": split,
                 })
             out[kind] = {"scenario": cfg["scenario"], "goal_pct": cfg["goal_pct"],
                          "optimum_deg": [float(v) for v in x], "noise_floor_mean_amp": floor,
                          "runs": runs,
                          "median_wall_s": statistics.median(r["wall_s"] for r in runs) if runs else None}
+    import os
+
+    out["machine"] = {"cpus": os.cpu_count(), "loadavg": os.getloadavg()}
     if args.json:
         print(json.dumps(out, indent=1))
         return
-    for kind, o in out.items():
+    print(f"machine: {out['machine']['cpus']} cpus, load average {out['machine']['loadavg'][0]:.1f}")
+    for kind, o in ((k, v) for k, v in out.items() if k != "machine"):
         print(f"{kind} demo ({o['scenario']}): goal {o['goal_pct']} %, noise floor (mean amplitude at "
               f"the exact optimum {np.round(o['optimum_deg'], 3).tolist()} deg) {o['noise_floor_mean_amp']:.3f}")
         for r in o["runs"]:
@@ -136,8 +203,9 @@ def main() -> None:
             print(f"  seed {r['seed']}: {'REACHED' if r['reached'] else 'NOT reached'}; goal signal "
                   f"{r['goal_reduction_pct']:.1f} %; mean reduction per step [{steps}] %; thrust "
                   f"{r['thrust_change_pct']:+.2f} %; steps to 1.2x floor: {r['steps_to_floor']}; "
-                  f"{r['wall_s']:.1f} s (goal < 120 s)")
+                  f"{r['wall_s']:.1f} s (goal: {'10' if kind == 'tracking' else '15'} s idle)")
             print(f"    stopped: {r['stop']}")
+            print("    split: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["split_s"].items()))
 
 
 if __name__ == "__main__":

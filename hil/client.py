@@ -25,6 +25,11 @@ __all__ = ["RigRefused", "RigTimeout", "RigClient", "RigStatus", "parse_address"
 
 DEFAULT_PORT = 47011
 
+#: Bytes of one FETCH chunk (the rig's largest, docs/protocol.md) and chunk requests in
+#: flight at once.
+FETCH_CHUNK = 8192
+FETCH_WINDOW = 16
+
 
 class RigRefused(RefusedError):
     """The rig answered with a NACK.
@@ -246,30 +251,120 @@ class RigClient:
         """All dynamic inputs to zero at once."""
         return RigStatus.from_payload(self.request(P.MsgType.STOP, {}))
 
-    def fetch(self, name: str, size: int, sha256: str, out_path) -> str:
-        """Fetch a recording from the rig in chunks into ``out_path`` (verified, atomic)."""
+    def fetch(self, name: str, size: int, sha256: str, out_path, *, window: int = FETCH_WINDOW) -> str:
+        """Fetch a recording from the rig in chunks into ``out_path`` (verified, atomic).
+
+        Up to ``window`` chunk requests are in flight at once (each with its own retries,
+        :meth:`request_many`): a chunk is an idempotent read, and on a link with a round
+        trip of a few ms a 2 MB recording one chunk at a time spends most of its time
+        waiting.
+        """
         out_path = os.fspath(out_path)
         h = hashlib.sha256()
-        offset = 0
+        offsets = list(range(0, int(size), FETCH_CHUNK))
         # replacing(): the output path is checked first (no FIFO, device or symlink), the
         # temporary file is removed on every error path, and a killed fetch's is removed
         # by the next one.
         with replacing(out_path) as tmp, open(tmp, "xb") as fh:
-            while offset < size:
-                ack = self.request(P.MsgType.FETCH, {"name": name, "offset": offset, "length": 8192})
-                try:
-                    chunk = base64.b64decode(ack.get("data", ""), validate=True)
-                except (TypeError, ValueError):
-                    chunk = b""
-                if ack.get("offset") != offset or not chunk:
-                    raise RefusedError(f"rig sent a bad chunk of {name} at offset {offset}")
-                fh.write(chunk)
-                h.update(chunk)
-                offset += len(chunk)
-            if offset != size or h.hexdigest() != sha256:
+            for first in range(0, len(offsets), 4 * max(1, window)):    # bounded memory
+                part = offsets[first:first + 4 * max(1, window)]
+                acks = self.request_many(P.MsgType.FETCH, [
+                    {"name": name, "offset": o, "length": FETCH_CHUNK} for o in part], window=window)
+                for o, ack in zip(part, acks):
+                    try:
+                        chunk = base64.b64decode(ack.get("data", ""), validate=True)
+                    except (TypeError, ValueError):
+                        chunk = b""
+                    if ack.get("offset") != o or len(chunk) != min(FETCH_CHUNK, size - o):
+                        raise RefusedError(f"rig sent a bad chunk of {name} at offset {o}")
+                    fh.write(chunk)
+                    h.update(chunk)
+            if h.hexdigest() != sha256:
                 raise RefusedError(f"fetched {name} does not match the rig's sha256/size "
-                                   f"({offset} of {size} bytes)")
+                                   f"({size} bytes)")
         return out_path
+
+    def request_many(self, mtype: P.MsgType, payloads: list, *, window: int = FETCH_WINDOW,
+                     timeout_s: float | None = None) -> list:
+        """Idempotent requests with up to ``window`` in flight; their ACK payloads in order.
+
+        Each request is retried with a fresh sequence number until its answer arrives
+        (as :meth:`request` does); the total timeout covers them all. Only for requests
+        the rig may answer in any order and more than once (FETCH of a chunk).
+
+        Raises
+        ------
+        RigRefused, RigTimeout
+            As :meth:`request`.
+        """
+        if not payloads:
+            return []
+        if self.boot is None:
+            # the first request learns the boot nonce the others carry
+            first = self.request(mtype, payloads[0], timeout_s=timeout_s)
+            if self.boot is None:
+                return [first] + [self.request(mtype, p, timeout_s=timeout_s) for p in payloads[1:]]
+            return [first] + self.request_many(mtype, payloads[1:], window=window,
+                                               timeout_s=timeout_s)
+        window = max(1, int(window))
+        total = self.timeout_s if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + total
+        out: list = [None] * len(payloads)
+        todo = deque(range(len(payloads)))
+        flight: dict[int, tuple[int, float]] = {}      # seq -> (index, resend at)
+        waits = [self.retry_s] * len(payloads)
+        attempts = 0
+        while todo or flight:
+            now = time.monotonic()
+            if now >= deadline:
+                raise RigTimeout(f"no answer from rig {self.address[0]}:{self.address[1]} within "
+                                 f"{total:g} s to {sum(v is None for v in out)} of "
+                                 f"{len(payloads)} requests after {attempts} attempts")
+            for seq, (i, due) in list(flight.items()):       # unanswered: send again
+                if now >= due and out[i] is None:
+                    del flight[seq]
+                    waits[i] = min(waits[i] * 1.5, 1.0)
+                    todo.appendleft(i)
+            while todo and len(flight) < window:
+                i = todo.popleft()
+                if out[i] is not None:
+                    continue
+                seq = self._next_seq()
+                body = {**payloads[i], "boot": self.boot}
+                data = P.encode(self._key, P.Frame(mtype, self.link_id, seq,
+                                                   self._timestamp_ns(), body))
+                self.attempts += 1
+                attempts += 1
+                try:
+                    self.sock.send(data)
+                except ConnectionRefusedError:
+                    pass
+                flight[seq] = (i, time.monotonic() + waits[i])
+            due = min((d for _, d in flight.values()), default=deadline)
+            frame = self._recv(min(due, deadline))
+            if frame is None:
+                continue
+            if frame.type == P.MsgType.SUMMARY and frame.link_id == 0:
+                self._stash.append(frame)
+                continue
+            seq = frame.payload.get("re")
+            if (frame.link_id != 0 or frame.type not in (P.MsgType.ACK, P.MsgType.NACK)
+                    or seq not in flight or frame.payload.get("re_link") != self.link_id):
+                continue  # not an answer to one of these (stream, stale ack, noise)
+            i, _ = flight.pop(seq)
+            self._learn(frame, time.monotonic_ns())
+            if frame.type == P.MsgType.ACK:
+                out[i] = frame.payload
+                continue
+            code = str(frame.payload.get("reason", "unknown"))
+            detail = str(frame.payload.get("detail", ""))
+            if code in ("rate", "stale") or (code == "replay" and "command id" not in detail):
+                todo.append(i)     # transient: send it again (a restarted rig: new nonce)
+                if code == "rate":
+                    time.sleep(min(waits[i], max(deadline - time.monotonic(), 0.0)))
+                continue
+            raise RigRefused(code, detail)
+        return out
 
     def subscribe(self, lease_s: float = 10.0) -> dict:
         """Subscribe this link to the per-revolution stream (renew before the lease ends)."""

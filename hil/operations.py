@@ -25,6 +25,9 @@ from hhcctl.pipelines.proposal import Proposal
 
 __all__ = ["PushResult", "RecordResult", "push", "record", "rig_gamma", "check_against_rig"]
 
+#: Shortest wait between two polls of a recording, s.
+_MIN_POLL_S = 0.002
+
 
 def rig_gamma(mode: str, controls: dict) -> list[float] | None:
     """The rig's controls (header form) as gamma, or None where it reports none."""
@@ -207,18 +210,29 @@ def record(client: RigClient, revs: int, test_point: str, out_path, *, timeout_s
     total = 60.0 + 2.0 * revs / 17.5 if timeout_s is None else float(timeout_s)
     deadline = time.monotonic() + total
     payload = {"record_id": rid, "revs": int(revs), "test_point": str(test_point)}
+    seen = None      # (time, revolutions recorded) when the count last moved
     while True:
         ack = client.request(P.MsgType.RECORD, payload)
+        got = ack.get("recorded")
+        got = int(got) if isinstance(got, int) and not isinstance(got, bool) else 0
         if on_progress is not None:
-            got = ack.get("recorded")
-            on_progress(int(got) if isinstance(got, int) else 0, int(revs))
+            on_progress(got, int(revs))
         if ack.get("state") == "done":
             break
         if ack.get("state") == "failed":
             raise RefusedError(f"rig recording {rid} failed: {ack.get('error', 'unknown')}")
-        if time.monotonic() >= deadline:
+        now = time.monotonic()
+        if now >= deadline:
             raise RigTimeout(f"rig recording {rid} not done within {total:g} s (state {ack.get('state')})")
-        time.sleep(poll_s)
+        # Wait about as long as the rest takes at the pace the rig records (its speed
+        # factor over real time, as measured here), never longer than poll_s: an emulator
+        # at 50x is not polled as if it ran in real time, nor kept waiting once done.
+        wait = poll_s
+        if seen is not None and got > seen[1] and now > seen[0]:
+            wait = min(poll_s, max(_MIN_POLL_S, (revs - got) * (now - seen[0]) / (got - seen[1])))
+        if seen is None or got > seen[1]:
+            seen = (now, got)
+        time.sleep(wait)
     path = client.fetch(ack["name"], int(ack["size"]), ack["sha256"], out_path)
     return RecordResult(path, ack["name"], ack["sha256"], int(ack["size"]), int(ack["revolutions"]),
                         bool(ack.get("settled", True)), str(test_point), rid)
