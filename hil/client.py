@@ -26,9 +26,10 @@ __all__ = ["RigRefused", "RigTimeout", "RigClient", "RigStatus", "parse_address"
 DEFAULT_PORT = 47011
 
 #: Bytes of one FETCH chunk (the rig's largest, docs/protocol.md) and chunk requests in
-#: flight at once.
+#: flight at once: 8 lost none on loopback, 16 (176 kB of answers at once) lost about 4 %
+#: of them to the socket buffers, each re-sent after the retry wait.
 FETCH_CHUNK = 8192
-FETCH_WINDOW = 16
+FETCH_WINDOW = 8
 
 
 class RigRefused(RefusedError):
