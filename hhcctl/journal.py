@@ -167,12 +167,18 @@ class Journal:
     Parameters
     ----------
     path : str or os.PathLike
+    listener : callable(entry), optional
+        Told of every entry once it is on disk, as :func:`read_journal` would give it
+        (the live view, hhcctl.live); it must only queue and return. One that raises is
+        counted (``listener_faults``).
     """
 
-    def __init__(self, path):
+    def __init__(self, path, listener=None):
         self.path = os.fspath(path)
         self._checked = False
         self._prev = ""      # the chain value of the last line written or found
+        self.listener = listener
+        self.listener_faults = 0
 
     def read(self) -> JournalContents:
         """The journal's contents (empty when the file does not exist yet)."""
@@ -241,4 +247,10 @@ class Journal:
             os.close(fd)
         if new:
             fsync_dir(os.path.dirname(os.path.abspath(self.path)))
-        return json.loads(line)   # as a reader will read it back
+        written = json.loads(line)   # as a reader will read it back
+        if self.listener is not None:
+            try:
+                self.listener(json.loads(line))  # its own copy
+            except Exception:  # the view must never stop the run
+                self.listener_faults += 1
+        return written
