@@ -19,7 +19,14 @@ Everything runs on 127.0.0.1 against emulated rigs this script starts and stops:
    (SIGSTOP) and at ``--speed 0.05``, against the timeout;
 6. restarts: frames captured before a restart, replayed after it: refused / tried;
 7. the CLI fuzz of ``tests/test_cli_bad_input.py``: cases, exit codes, hangs,
-   partial files (the test asserts; here the figures are printed).
+   partial files (the test asserts; here the figures are printed);
+8. resume faults (issue 26): ``hhcctl loop`` killed with SIGKILL right after step 1's
+   push and in the middle of identification, the rig zeroed by its watchdog, then
+   ``loop --resume`` (held: every booked recording carries its point's controls); the
+   journal and run file damaged every way of ``tests/test_loop_resume.py`` (held: refused
+   in one line naming the line or file, nothing in the folder changed); a resume with
+   another key (held: one line, nothing journaled). Printed as cases / held / broke
+   (``--resume-only`` runs this area alone).
 
 Campaign faults (issue 26; ``--campaign-only`` runs this area alone): one bit flipped at
 offsets all over both tables of a campaign (held: refused in one line naming the file,
@@ -364,6 +371,58 @@ def cli_fuzz(n: int) -> dict:
     return figures
 
 
+def resume_faults() -> dict:
+    """Area 8: the probe's resume faults, cases / held / broke (the cases and their checks
+    are those of ``tests/test_loop_resume.py``)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import test_loop_resume as T
+
+    broke: dict = {}
+    held = 0
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        keyfile = d / "rig.key"
+        generate_key(keyfile)
+        with start_in_thread("paper-hover-tracking", keyfile, speed=1000, seed=5,
+                             export_dir=d / "export",
+                             limits=RigLimits(watchdog_s=T.WATCHDOG_S)) as rig:
+            kills = {"kill_after_push": ("step-01", lambda ev: any(
+                         e["event"] == "pushed" and e.get("step") == 1 for e in ev), ()),
+                     "kill_mid_identification": ("ident-03", lambda ev: sum(
+                         e["event"] == "recording" for e in ev) == 3, ("--steps", "0"))}
+            for name, (hang, when, extra) in kills.items():
+                try:
+                    T.kill_when(rig, keyfile, d / name, hang, when, extra)
+                    T.resume(rig, keyfile, d / name)
+                    bad = T.off_their_controls(d / name)
+                except Exception as exc:  # a case that breaks is counted, not fatal
+                    bad = [f"{type(exc).__name__}: {exc}"]
+                if bad:
+                    broke[name] = str(bad)[:300]
+                else:
+                    held += 1
+            T.crash_at_the_first_proposal(rig, keyfile, d / "run")
+            n = len(T._lines(d / "run"))
+            for name, (how, words) in T.tamper_cases(n).items():
+                why = T.tampered_resume(d / "run", d / name, keyfile, how, words)
+                if why:
+                    broke[name] = why[:300]
+                else:
+                    held += 1
+            other = d / "other.key"
+            generate_key(other)
+            lines = T._lines(d / "run")
+            code, out = T.resume_cli(other, d / "run")
+            if code == 2 and len(out.splitlines()) == 1 and T._lines(d / "run") == lines:
+                held += 1
+            else:
+                broke["another_key"] = f"exit {code}: {out}"[:300]
+    cases = held + len(broke)
+    return {"cases": cases, "held": held, "broke": len(broke), "broken": broke,
+            "seconds": round(time.perf_counter() - t0, 1)}
+
+
 def campaign_faults(flips_per_file: int = 400) -> dict:
     """The campaign-table faults: cases / held / broke (``tests/test_campaign_integrity.py``
     holds the same cases as assertions)."""
@@ -451,11 +510,17 @@ def main() -> None:
     ap.add_argument("--fuzz", type=int, default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--campaign-only", action="store_true", help="run the campaign faults only")
+    ap.add_argument("--resume-only", action="store_true", help="run the resume faults only")
     args = ap.parse_args()
     if args.campaign_only:
         r = campaign_faults(100 if args.quick else 400)
         print(f"campaign faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}")
         print(json.dumps({"campaign_faults": r}), flush=True)
+        return
+    if args.resume_only:
+        res = resume_faults()
+        print(f"resume faults: cases {res['cases']} / held {res['held']} / broke {res['broke']}")
+        print(json.dumps({"resume_faults": res}), flush=True)
         return
     quick = args.quick
     with tempfile.TemporaryDirectory() as d:
@@ -479,6 +544,9 @@ def main() -> None:
     res["campaign_faults"] = r = campaign_faults(100 if quick else 400)
     print(f"campaign faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}",
           flush=True)
+    res["resume_faults"] = resume_faults()
+    r = res["resume_faults"]
+    print(f"resume faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}", flush=True)
     res["machine"]["loadavg_end"] = os.getloadavg()
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))
