@@ -223,7 +223,7 @@ def main() -> None:
                       f"{f['worst_ratio']:.3f}x, ranks {min(f['ranks'])}..{max(f['ranks'])}, "
                       f"stop {f['stop']}", flush=True)
     out["wall_s"] = time.monotonic() - t_all
-    out["verdict"] = _verdict(out["cells"], a.steps)
+    out["verdict"] = _verdict(out["cells"], a.steps, cfg["limit"])
     if a.json:
         print(json.dumps(out, indent=1))
     else:
@@ -253,7 +253,7 @@ def _print_cell(c):
     print(line, flush=True)
 
 
-def _verdict(cells, steps):
+def _verdict(cells, steps, limit=0.3):
     lines = []
     hand = [c for c in cells if "by_hand" in c]
     if hand:
@@ -283,7 +283,7 @@ def _verdict(cells, steps):
     bad = [c for c in reach if c["loop"]["best_pct"] < 90.0 and c["exact_best_pct"] >= 92.0]
     lines.append(f">= 90 % within {steps} steps where |phase| <= 90 deg: {len(ok)} of {len(reach)} "
                  f"cells; {len(limited)} more are limit-bound (the exact T's optimum within "
-                 f"0.3 deg is below 92 %); {len(bad)} missed: "
+                 f"{limit:g} deg is below 92 %); {len(bad)} missed: "
                  + (", ".join(f"({c['phase_deg']:g}, {c['gain']:g})" for c in bad) or "none"))
     worst = max(cells, key=lambda c: c["loop"]["worst_ratio"])
     lines.append(f"worst recording of the loop: {worst['loop']['worst_ratio']:.3f}x the baseline "

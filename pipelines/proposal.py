@@ -709,8 +709,10 @@ def propose_next(tmatrix, recording, limit: float, *, step_gain: float | None = 
     updates = [u for u in (tm.parameters or {}).get("updates", [])
                if isinstance(u, dict) and u.get("kind") in ("step", "anchor")]
     last = (tm.last_point or {}).get("sha256")
+    pol = None
     if updates and file_sha256(recording) == last:
-        nxt = StepPolicy.from_tmatrix(tm, settings).next()
+        pol = StepPolicy.from_tmatrix(tm, settings)
+        nxt = pol.next()
     else:
         nxt = NextStep("step", 1.0, None, "full",
                        "no step history of T ends at this recording: a full step as "

@@ -301,3 +301,49 @@ def test_the_cautious_term_shortens_the_step_where_t_is_uncertain(work, tmp_path
     assert cautious < 0.995 * plain, (cautious, plain)
     near = step(d / "T.json", None) / step(d / "T.json", off)
     assert abs(near - 1.0) < 0.2 * (1.0 - cautious / plain)
+
+
+def test_solve_follows_the_step_policy_from_t_history_revert_then_stop(work, tmp_path):
+    """By hand: anchor, a first step at the policy's gain, a step that raised the loads ->
+    solve proposes the revert with its reason, then a damped step, then a second rise ->
+    solve refuses with exit 1 and one line. --json names the rule."""
+    d, paths, base, T, F0 = work
+    utc = iter(f"2026-01-03T00:{m:02d}:00.000Z" for m in range(60))
+    b = write_recording(tmp_path / "b.tdx", F0, np.zeros(4), start_utc=next(utc))
+    r = _run("identify", "--prior", d / "T.json", "--base", b, "-o", tmp_path / "T0.json")
+    assert r.exit_code == 0, r.output
+
+    def solve(k, *extra):
+        r = _run("solve", "--tmatrix", tmp_path / f"T{k}.json", cur, "--limit", "0.3",
+                 "--json", "-o", tmp_path / f"p{k}.json", *extra)
+        return r, (json.loads(r.output) if r.exit_code == 0 else None)
+
+    def record_and_update(k, gamma, F):
+        rec = write_recording(tmp_path / f"s{k}.tdx", F, gamma, start_utc=next(utc))
+        r = _run("identify", "--prior", tmp_path / f"T{k}.json", rec,
+                 "-o", tmp_path / f"T{k + 1}.json")
+        assert r.exit_code == 0, r.output
+        return rec
+
+    cur = b
+    r, p = solve(0)
+    assert r.exit_code == 0, r.output
+    assert p["policy"]["rule"] == "first-step" and p["policy"]["gain"] == pytest.approx(0.2)
+    assert p["step_gain"] == pytest.approx(0.2)
+    cur = record_and_update(0, p["gamma_deg"], 1.6 * F0)        # the loads rose
+    r, p = solve(1)
+    assert r.exit_code == 0, r.output
+    assert p["policy"]["rule"] == "revert" and p["solver"]["name"] == "revert"
+    assert p["gamma_deg"] == pytest.approx([0.0] * 4) and "loads rose" in p["policy"]["reason"]
+    cur = record_and_update(1, np.zeros(4), F0)                  # the revert's recording
+    r, p = solve(2)
+    assert r.exit_code == 0 and p["policy"]["rule"] == "damped", r.output
+    assert p["policy"]["gain"] == pytest.approx(0.2 * 0.35)
+    cur = record_and_update(2, p["gamma_deg"], 1.5 * F0)         # rose again
+    r = _run("solve", "--tmatrix", tmp_path / "T3.json", cur, "--limit", "0.3",
+             "-o", tmp_path / "p3.json")
+    assert r.exit_code == 1 and "step policy" in r.output and "rose again" in r.output, r.output
+    assert r.output.count("\n") == 1 and not (tmp_path / "p3.json").exists()
+    # the operator's own gain is theirs; a stop still holds
+    r, _ = solve(3, "--step-gain", "1")
+    assert r.exit_code == 1
