@@ -31,6 +31,8 @@ import numpy as np
 from hhcctl.errors import InputError
 
 __all__ = [
+    "limit_region",
+    "describe_limit",
     "MODES",
     "HHC_ORDERS",
     "HHC_KEYS",
@@ -260,6 +262,28 @@ def hhc_form(c: float, s: float, constraint: str) -> float:
     if constraint == "circle":
         return math.hypot(c, s)
     return max(abs(c), abs(s))
+
+
+def limit_region(mode: str, constraint: str) -> str:
+    """The one name of the region a limit allows, as every output prints it.
+
+    In tracking mode each control is one blade's offset, so every controller form
+    (``l1``, ``circle``, ``box`` per control) is the same region, each blade within
+    +-delta: its name is ``box``, the name ``excite`` uses. In HHC mode the form of each
+    harmonic's (cos, sin) pair (:func:`hhc_form`) is the name.
+    """
+    return "box" if mode == "tracking" else str(constraint)
+
+
+def describe_limit(mode: str, constraint: str, delta_deg) -> str:
+    """A limit in words: ``0.3 deg, box (each blade offset within +-0.3 deg)``."""
+    d = f"{float(delta_deg):g}" if isinstance(delta_deg, (int, float)) else "delta"
+    region = limit_region(mode, constraint)
+    what = {"box": (f"each blade offset within +-{d} deg" if mode == "tracking"
+                    else f"|cos|, |sin| of each harmonic within {d} deg"),
+            "l1": f"|cos| + |sin| of each harmonic within {d} deg",
+            "circle": f"amplitude of each harmonic within {d} deg"}.get(region, region)
+    return f"{d} deg, {region} ({what})"
 
 
 @dataclass(frozen=True)

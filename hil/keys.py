@@ -7,6 +7,7 @@ authenticates nothing.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import secrets
 import stat
@@ -15,7 +16,7 @@ from hhcctl.atomic_files import check_output_path, replacing
 from hhcctl.errors import InputError
 from hhcctl.input_files import require_regular_file
 
-__all__ = ["KEY_SIZE", "generate_key", "load_key"]
+__all__ = ["KEY_SIZE", "generate_key", "load_key", "key_fingerprint"]
 
 KEY_SIZE = 32
 
@@ -76,3 +77,23 @@ def load_key(path) -> bytes:
     if len(key) != KEY_SIZE:
         raise InputError(f"key file holds {len(key)} bytes, expected {KEY_SIZE}", path)
     return key
+
+
+def key_fingerprint(key: bytes) -> str:
+    """A short name of a key that says which key signed a run, and nothing about the key.
+
+    The first 64 bits of a SHA-256 over a fixed label and the key, in four groups
+    (``3f2a-9c41-07be-d5e8``); a report or journal can print it where the key itself must
+    never appear. Two runs with one fingerprint were signed with the same key.
+
+    Parameters
+    ----------
+    key : bytes
+        From :func:`load_key`.
+
+    Returns
+    -------
+    str
+    """
+    h = hashlib.sha256(b"hhcctl rig key fingerprint\0" + bytes(key)).hexdigest()[:16]
+    return "-".join(h[i:i + 4] for i in range(0, 16, 4))

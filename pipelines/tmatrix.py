@@ -21,7 +21,8 @@ from hhcctl.controls import control_labels
 from hhcctl.input_files import is_finite_number, load_json
 from hhcctl.errors import FormatError
 
-__all__ = ["TMatrix", "Observability", "observability", "FORMAT", "VERSION", "RANK_SNR"]
+__all__ = ["TMatrix", "Observability", "observability", "FORMAT", "VERSION", "RANK_SNR",
+           "amplitude_noise_floor"]
 
 #: A direction of T is observable when its gain is this many times the noise of its
 #: estimate (docs/controller.md, "Rank rule")
@@ -422,3 +423,38 @@ class TMatrix:
         tm = cls.from_json(doc, str(path))
         tm.sha256 = hashlib.sha256(data).hexdigest()
         return tm
+
+
+def amplitude_noise_floor(noise_floor) -> dict:
+    """The noise floor of each n/rev amplitude: the one definition every output uses.
+
+    Identification measures, per row (``"Z1.1c"``, ``"Z1.1s"``), the recording-to-recording
+    standard deviation of the coefficient (``quality["noise_floor"]``). The noise of the
+    n/rev vector a person compares with an amplitude is the root sum of squares of its
+    cosine and sine rows, ``sqrt(sd_c**2 + sd_s**2)`` (sqrt 2 times one row's figure when
+    both are equal): the console, ``tmatrix show``, the report and the progression plot
+    all print this.
+
+    Parameters
+    ----------
+    noise_floor : dict or float
+        Row label -> standard deviation (load unit), or one figure for every row.
+
+    Returns
+    -------
+    dict
+        ``"SIGNAL.n"`` -> amplitude noise floor (load unit), for each signal and order
+        with both rows; a single figure gives ``{"*": sqrt(2) * figure}``.
+    """
+    if is_finite_number(noise_floor):
+        return {"*": math.hypot(noise_floor, noise_floor)}
+    if not isinstance(noise_floor, dict):
+        return {}
+    out = {}
+    for row, c in noise_floor.items():
+        if not (isinstance(row, str) and row.endswith("c") and is_finite_number(c)):
+            continue
+        s = noise_floor.get(row[:-1] + "s")
+        if is_finite_number(s):
+            out[row[:-1]] = math.hypot(c, s)
+    return out

@@ -9,6 +9,8 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
+from pathlib import Path
+
 from hhcctl.cli import cli
 from hhcctl.errors import FormatError, InputError
 from hhcctl.pipelines.analysis import analyze
@@ -62,7 +64,7 @@ def test_imbalance_from_recording_uses_its_azimuths(tmp_path):
     rec = write_recording(tmp_path / "r.tdx", c, s, az=az)
     res = draw("imbalance", [rec], tmp_path / "imb.png")
     with Image.open(res.paths[0]) as im:
-        assert im.size == res.size_px == (700, 700)
+        assert im.size == res.size_px == (1050, 1050)   # 7 in at 150 dpi
     ref = analyze(rec, harmonics=[1], signals=ZS, interference=False)
     np.testing.assert_allclose(res.c[0], [ref.stats(z, 1).c for z in ZS])
     np.testing.assert_allclose(res.s[0], [ref.stats(z, 1).s for z in ZS])
@@ -97,7 +99,7 @@ def test_progression_from_workfolder(tmp_path, wf):
     root, truth = wf
     res = draw("progression", [root], tmp_path / "p.png")
     with Image.open(res.paths[0]) as im:
-        assert im.size == (900, 500)
+        assert im.size == (1350, 840)   # 9 x 5.6 in at 150 dpi
     np.testing.assert_allclose(res.amp, truth["amp"].mean(axis=1))
     assert res.phase == truth["phase"]
     assert list(res.numbers) == list(range(1, 15))
@@ -207,7 +209,7 @@ def test_clock_from_workfolder(tmp_path, wf):
     root, truth = wf
     res = draw("clock", [root], tmp_path / "c.png")
     with Image.open(res.paths[0]) as im:
-        assert im.size == (700, 700)
+        assert im.size == (1050, 1050)
     assert res.steps == ["B", "1", "2", "3"]
     rows = [0, 11, 12, 13]
     np.testing.assert_allclose(res.c, truth["c"][rows])
@@ -256,7 +258,7 @@ def test_journal_truncated_tail_and_bad_line(tmp_path):
 def test_cli_plot_ok_and_bad_inputs(tmp_path, wf):
     root, _ = wf
     code, out = run(["plot", "progression", str(root), "-o", str(tmp_path / "p.png")])
-    assert code == 0 and "900 x 500 px" in out
+    assert code == 0 and "1350 x 840 px" in out
     code, out = run(["plot", "pie", str(root), "-o", str(tmp_path / "p.png")])
     assert_one_line_error(code, out, "unknown plot kind 'pie'")
     bad = tmp_path / "bad.tdx"
@@ -363,3 +365,52 @@ def test_plot_to_pdf(tmp_path, wf):
     assert_one_line_error(code, text, "--log-scale")
     code, text = run(["plot", "clock", str(root), "-o", str(tmp_path / "c.gif")])
     assert_one_line_error(code, text, ".png or .svg or .pdf")
+
+
+def test_nothing_is_clipped_and_legends_sit_outside_the_data(tmp_path, monkeypatch):
+    """Every plot kind of a work folder: the figure's tight bounding box (every artist,
+    labels and legend included) lies inside its canvas, and no legend overlaps the axes'
+    data area. Figures are drawn at 150-200 dpi."""
+    from hhcctl.reporting import plots
+    from hhcctl.reporting.plot_data import draw_all
+    from workfolder_fakes import make_hhc_workfolder, make_workfolder
+
+    figs = {}
+    real_save = plots._save
+
+    def keep(fig, out):
+        figs[Path(str(out)).stem + ":" + Path(str(out)).parent.name] = fig
+        return real_save(fig, out)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    root, _ = make_workfolder(tmp_path / "trk")
+    hroot = make_hhc_workfolder(tmp_path / "hhc")[0]
+    draw_all(root, out_dir=tmp_path / "p1")
+    draw_all(hroot, out_dir=tmp_path / "p2")
+    assert len(figs) == 10   # 6 tracking kinds, 4 of the HHC fake (no imbalance, no T)
+    assert 150 <= plots.DPI <= 200
+    for name, fig in figs.items():
+        r = fig.canvas.get_renderer()
+        tight = fig.get_tightbbox(r).transformed(fig.dpi_scale_trans)   # pixels
+        W, H = fig.bbox.width, fig.bbox.height
+        px = 1.0
+        assert tight.x0 >= -px and tight.y0 >= -px and tight.x1 <= W + px and tight.y1 <= H + px, \
+            (name, tight.bounds, (W, H))
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            if leg is None or ax.name == "polar":
+                continue
+            lb, ab = leg.get_window_extent(r), ax.get_window_extent(r)
+            overlap = max(0.0, min(lb.x1, ab.x1) - max(lb.x0, ab.x0)) * \
+                max(0.0, min(lb.y1, ab.y1) - max(lb.y0, ab.y0))
+            assert overlap <= 0.02 * lb.width * lb.height, (name, "legend over the data")
+
+
+def test_progression_is_logarithmic_with_identification_points(tmp_path):
+    from hhcctl.reporting.plots import plot_progression
+
+    res = plot_progression(tmp_path / "p.png", [130, 585, 300, 60, 8], ["baseline", "ident", "ident",
+                                                                       "step", "step"])
+    assert res.log
+    res = plot_progression(tmp_path / "q.png", [130, 60, 8], ["baseline", "step", "step"])
+    assert not res.log

@@ -91,7 +91,14 @@ def test_readme_worked_example_runs_as_written(tmp_path):
     # the record after the push: the rig applied the proposal's offsets
     assert state["target"]["offsets_deg"] == pytest.approx(prop["gamma_deg"], abs=1e-9)
     assert (tmp_path / "after.tdx").stat().st_size > 0
-    assert (tmp_path / "run1" / "report.html").read_text().startswith("<!DOCTYPE html>")
+    report = (tmp_path / "run1" / "report.html").read_text()
+    assert report.startswith("<!DOCTYPE html>")
+    # the report is the run's record: its key, and the story read from the journal
+    from hhcctl.hil.keys import key_fingerprint, load_key
+
+    assert key_fingerprint(load_key(tmp_path / "rig.key")) in report
+    assert "rig inputs set to zero before the baseline" in report
+    assert not (tmp_path / "run1" / "loop.lock").exists()   # a clean finish leaves no lock
     assert (tmp_path / "progression.pdf").read_bytes()[:5] == b"%PDF-"
     # the emulator was quiet on the terminal; its datagram log is in rig.log
     assert "rig emulator:" in r.stderr

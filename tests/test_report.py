@@ -139,13 +139,13 @@ def hhc_report(tmp_path_factory):
 
 def test_tracking_report_sections(report):
     root, truth, res, doc = report
-    assert sections(doc) == ["offsets", "reduction", "plots", "progression", "steps",
+    assert sections(doc) == ["offsets", "reduction", "story", "plots", "progression", "steps",
                              "identification", "settings"]
     for must in ("plot-imbalance", "plot-controls", "paper A_1 baseline", "plot-progression",
                  'id="plot-tmatrix" class="wide"'):
         assert must in doc, must
     # tables a person reads, not dict dumps; the folder's path once, in the header
-    body = doc.split("</style>", 1)[1]
+    body = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", doc.split("</style>", 1)[1])
     for never in ("{", "None", "verification:", "target_pct"):
         assert never not in body, never
     assert body.count(str(root.parent)) == 1
@@ -154,9 +154,9 @@ def test_tracking_report_sections(report):
 
 def test_hhc_report_sections(hhc_report):
     root, res, doc = hhc_report
-    assert sections(doc) == ["offsets", "reduction", "plots", "progression", "steps",
+    assert sections(doc) == ["offsets", "reduction", "story", "plots", "progression", "steps",
                              "identification", "settings"]
-    body = doc.split("</style>", 1)[1]
+    body = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", doc.split("</style>", 1)[1])
     # no 1/rev imbalance plot of an HHC run, no paper A_1 columns of "-", no N+N*m mean
     assert "plot-imbalance" not in body and "paper A_1" not in body and "Not drawn yet" not in body
     assert "imbalance" in res.missing_plots and "load units" not in body
@@ -206,8 +206,12 @@ def test_report_pdf_pages(hhc_report, report, tmp_path):
         w, h = imgs[0].shape[1], imgs[0].shape[0]
         assert 1.35 < h / w < 1.48                          # A4 portrait
         colour = [((i.max(axis=2) - i.min(axis=2)) > 60).sum() for i in imgs]
-        ink = [(i.min(axis=2) < 128).sum() for i in imgs]
-        assert all(k > 200 for k in ink), (name, ink)      # no blank page
+        # anything not paper-white: text, table rules, the light colours of a plot
+        ink = [(i.min(axis=2) < 230).sum() for i in imgs]
+        # no blank or near-empty page; the last one may be short (the run settings alone)
+        assert all(k > 1500 for k in ink[:-1]) and ink[-1] > 500, (name, ink)
+        # the first page is the one-page summary: header, verdict and the final tables
+        assert ink[0] > 10000, (name, ink)
         assert colour[0] < 50 and max(colour) > 2000, (name, colour)  # tables, then plots
 
 
@@ -219,3 +223,124 @@ def test_report_pdf_refused_without_chromium(report, tmp_path):
     with pytest.raises(RefusedError, match="Chromium"):
         write_pdf(html, tmp_path / "x.pdf", chromium=str(tmp_path / "no-chromium"))
     assert not (tmp_path / "x.pdf").exists()
+
+
+# ------------------------------------------------------------------------------------
+# the report as the record of a run: header and story read back from the HTML
+# ------------------------------------------------------------------------------------
+def _story_rows(doc):
+    """The story table's rows as (time, what, words), unescaped."""
+    import html as html_mod
+
+    m = re.search(r'<table class="story">.*?<tbody>(.*?)</tbody>', doc, re.S)
+    assert m, "no story table"
+    rows = re.findall(r"<tr>(.*?)</tr>", m.group(1), re.S)
+    return [tuple(html_mod.unescape(c) for c in re.findall(r"<td[^>]*>(.*?)</td>", r, re.S))
+            for r in rows]
+
+
+def _header(doc):
+    import html as html_mod
+
+    m = re.search(r'<table class="header">.*?<tbody>(.*?)</tbody>', doc, re.S)
+    assert m, "no header table"
+    cells = re.findall(r"<td[^>]*>(.*?)</td>", m.group(1), re.S)
+    return {html_mod.unescape(k): html_mod.unescape(v) for k, v in zip(cells[::2], cells[1::2])}
+
+
+def test_report_header_and_story_of_every_step(tmp_path):
+    from hhcctl.hil.keys import key_fingerprint
+
+    root, _ = make_workfolder(tmp_path / "run", steps=2, idents=3)
+    run = json.loads((root / "run.json").read_text())
+    fp = key_fingerprint(b"k" * 32)
+    run.update(software="hhcctl 0.1.0", key_fingerprint=fp, run_id="abcd1234", rig="127.0.0.1:5",
+               thrust="hold", thrust_compensation=True, revs=64, ident_points=3)
+    (root / "run.json").write_text(json.dumps(run))
+    ev = [json.loads(x) for x in (root / "journal.jsonl").read_text().splitlines()]
+    # what a real run journals beside the fake's recordings: the zeroing, a retried point,
+    # the T update and the guard's decisions, a revert
+    extra_first = [{"time_utc": "2026-01-01T00:00:01Z", "event": "controls_zeroed",
+                    "before": "baseline", "previous": {}, "reason": "the baseline is recorded "
+                    "with every dynamic input at zero"},
+                   {"time_utc": "2026-01-01T00:00:02Z", "event": "recording_unsteady",
+                    "phase": "baseline", "index": 0, "attempt": 1,
+                    "path": "recordings/000-baseline.tdx", "reason": "Z2 1/rev drifts 9 N",
+                    "retry": True}]
+    out = extra_first
+    for e in ev:
+        out.append(e)
+        if e["event"] == "step_result":
+            k = e["step"]
+            out.append({"event": "t_updated", "step": k, "version_file": f"tmatrix/T-{k:02d}.json",
+                        "correction": {"phase_deg": 4.0, "gain": 1.1}, "explained": 0.05})
+            if k == 1:
+                out.append({"event": "guard", "step": k, "decision": {
+                    "action": "continue", "reason": "step met its prediction; next step gain 0.8",
+                    "gain": 0.8}})
+            else:
+                out.append({"event": "guard", "step": k, "decision": {
+                    "action": "revert", "reason": "loads 1.4x the best so far"}})
+                out.append({"event": "revert_proposal", "step": k, "path": "proposals/revert-02.json",
+                            "gamma_deg": [0.1, 0.0, -0.1, 0.0], "reason": "loads 1.4x the best"})
+    (root / "journal.jsonl").write_text("".join(json.dumps(e) + "\n" for e in out))
+    write_report(root, root / "r.html")
+    doc = (root / "r.html").read_text()
+
+    head = _header(doc)
+    assert head["rig key fingerprint"] == fp and re.fullmatch(r"([0-9a-f]{4}-){3}[0-9a-f]{4}", fp)
+    assert head["software"].startswith("hhcctl 0.1.0 ran the loop")
+    assert "paper-hover-tracking" in head["rig"] and "127.0.0.1:5" in head["rig"]
+    assert head["started / report written"].startswith("2026-01-01T00:00:00Z / ")
+    assert head["limit"] == "0.3 deg, box (each blade offset within +-0.3 deg)"
+    assert head["thrust"] == "hold, compensation on"
+    assert head["approval"] == "automatic (closed loop)"
+
+    story = _story_rows(doc)
+    words = [w for _, _, w in story]
+    whats = [w for _, w, _ in story]
+    assert words[0].startswith("rig inputs set to zero before the baseline")
+    assert "000-baseline.tdx not steady (Z2 1/rev drifts 9 N); recorded again" in words[1]
+    # every step in order: proposal, approval, push, recording, verdict, T update, guard
+    for k in (1, 2):
+        mine = [w for wh, w in zip(whats, words) if wh == f"step {k}"]
+        kinds = [w.split()[0] for w in mine]
+        assert kinds[:3] == ["proposal", "approved", "pushed"], mine
+        assert any(w.startswith("verdict: mean amplitude") for w in mine)
+        assert any(w.startswith(f"T updated from the step (tmatrix/T-{k:02d}.json): phase +4.0 deg")
+                   and "5.0 % of the change left unexplained" in w for w in mine)
+    assert any("divergence guard: REVERT" in w for w in words)
+    assert any(w.startswith("revert proposal revert-02.json") for w in words)
+    assert words[-1].startswith("stopped: steps")
+    i_rec = next(i for i, w in enumerate(words) if w.startswith("step 1: step-01.tdx"))
+    i_push = next(i for i, w in enumerate(words) if w.startswith("pushed to the rig as command cmd-1"))
+    assert i_push < i_rec
+
+
+def test_paper_figures_only_beside_the_papers_scenario(tmp_path):
+    root, _ = make_workfolder(tmp_path / "run", steps=2, idents=3)
+    run = json.loads((root / "run.json").read_text())
+    run["scenario"] = None
+    run["rig"] = "10.0.0.7:47011"
+    (root / "run.json").write_text(json.dumps(run))
+    res = write_report(root, root / "r.html")
+    doc = (root / "r.html").read_text()
+    assert not res.tables.paper and not res.tables.has_paper_table2
+    for paper_figure in ("-92.5", "-90.4", "+0.31", "paper Table", "section 5.2", "Fig. 7 text",
+                         "paper A_1"):
+        assert paper_figure not in doc, paper_figure
+    assert "Not the source paper's scenario" in doc
+    from hhcctl.reporting.plot_data import plot_data
+
+    assert plot_data("progression", [root])["paper"] is None   # no paper curve on the plot
+    assert _header(doc)["rig"] == "rig at 10.0.0.7:47011"
+    text = res.tables.format_text()
+    assert "paper" not in text.replace("not the paper's scenario", "")
+
+
+def test_predicted_thrust_is_filled_when_thrust_was_held():
+    from hhcctl.reporting.report import _thrust_predicted
+
+    assert _thrust_predicted({"mode": "tracking", "thrust": {"policy": "hold"}}) == \
+        "0 (held: offsets sum to 0)"
+    assert _thrust_predicted({"thrust": {"policy": "hold", "predicted_change_N": 2.25}}) == "+2.2"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from hhcctl.cli import text
+from hhcctl.controls import describe_limit
 from hhcctl.cli.arguments import SEED, FiniteFloat, count
 from hhcctl.cli.options import (config_option, echo_json, harmonics_option, json_option,
                                 limit_option, require_rig, settle_option, signals_option)
@@ -37,8 +38,8 @@ def excite_cmd(mode, limit, points, shape, zero_sum, seed, blades, thrust_compen
     if as_json:
         echo_json({"path": output, **sch.to_json()})
         return
-    click.echo(f"{output}: {points} {mode} points within {limit:g} deg ({sch.shape}"
-               f"{', zero-sum' if zero_sum else ''})")
+    click.echo(f"{output}: {points} {mode} points within {describe_limit(mode, sch.shape, limit)}"
+               f"{', zero-sum' if zero_sum else ''}")
 
 
 @click.command("identify")
@@ -138,8 +139,6 @@ def tmatrix_show(file, as_json):
         echo_json(tm.to_json())
         return
     click.echo(text.format_tmatrix(tm))
-    op = tm.operating_point
-    if op:
-        click.echo("operating point: " + ", ".join(f"{k}={v}" for k, v in op.items()
-                                                   if v is not None))
+    if tm.operating_point:
+        click.echo(text.format_operating_point(tm.operating_point))
     click.echo(f"created {tm.created_utc}; sha256 {tm.sha256}")

@@ -120,7 +120,8 @@ def status_cmd(rig, key_path, timeout_s, as_json):
     click.echo(f"applied: {text.format_controls(st.controls)}")
     if st.raw.get("ramping"):
         click.echo(f"target:  {text.format_controls(st.target)}  (ramping)")
-    click.echo(f"settled: {st.raw.get('settled')}  rev {st.raw.get('rev_index')}  "
+    settled = {True: "yes", False: "no (transient decaying)"}.get(st.raw.get("settled"), "unknown")
+    click.echo(f"settled: {settled}  rev {st.raw.get('rev_index')}  "
                f"last command {st.raw.get('last_command_id') or '-'}")
     acc = ", ".join(f"{k} {v}" for k, v in sorted(st.counters.get("accepted", {}).items())) or "none"
     ref = ", ".join(f"{k} {v}" for k, v in sorted(st.counters.get("refused", {}).items())) or "none"

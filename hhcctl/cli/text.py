@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from hhcctl.controls import describe_limit
+
 __all__ = ["describe_proposal", "format_tmatrix", "format_analysis", "format_controls",
-           "margin_lines"]
+           "margin_lines", "format_operating_point"]
 
 
 def describe_proposal(proposal, status=None) -> str:
@@ -28,7 +30,8 @@ def describe_proposal(proposal, status=None) -> str:
 
         now = rig_gamma(p.mode, status.controls)
     kind = "blade offsets" if p.mode == "tracking" else "HHC coefficients"
-    tag = "keyed tag verified" if p.authenticated else "keyed tag not verified: display only"
+    tag = ("signed with the rig key (keyed tag verified)" if p.authenticated else
+           "signature not checked without the rig key: display only")
     sha = f"sha256 {p.sha256[:16]}, {tag}, " if p.sha256 else ""
     lines = [f"Proposal {p.path or '(not written)'}  ({sha}created {p.created_utc})",
              f"Mode: {p.mode} ({kind}, deg)",
@@ -53,7 +56,7 @@ def describe_proposal(proposal, status=None) -> str:
                  "Predicted reduction: not given")
     lim = p.limits
     step = lim.get("max_step_deg")
-    lines.append(f"Limits: delta {lim.get('delta_deg')} deg ({lim.get('constraint', 'l1')})"
+    lines.append(f"Limits: {describe_limit(p.mode, lim.get('constraint', 'l1'), lim.get('delta_deg'))}"
                  + (f", max step {step} deg" if step is not None else ", no step limit"))
     if p.active_constraints:
         lines.append(f"Active constraints: {', '.join(map(str, p.active_constraints))}")
@@ -72,7 +75,8 @@ def describe_proposal(proposal, status=None) -> str:
         if isinstance(s.get("solve_time_s"), (int, float)):
             line += f", {s['solve_time_s'] * 1e3:.2f} ms"
         if isinstance(ver.get("kkt_residual"), (int, float)):
-            line += f"; verified ({ver.get('method', '?')}, KKT {ver['kkt_residual']:.1e})"
+            line += (f"; optimal, checked apart from the solver ({ver.get('method', '?')}, "
+                     f"optimality-condition (KKT) residual {ver['kkt_residual']:.1e})")
         lines.append(line)
     lines += margin_lines({"robustness": p.extra.get("robustness"), "rank": p.extra.get("rank"),
                            "step_gain": p.extra.get("step_gain"), "revert": p.extra.get("revert")})
@@ -125,6 +129,31 @@ def format_tmatrix(tm) -> str:
     for path, n in q.get("settling", {}).items():
         lines.append(f"settling: first {n} revolutions of {path} left out")
     return "\n".join(lines)
+
+
+def format_operating_point(op: dict) -> str:
+    """T's operating point in one line, each value rounded to what it supports: angles to
+    0.001 deg (the controls' resolution), the rotor speed to 0.001 Hz, test points named by
+    count and range."""
+    parts = []
+    for k, v in op.items():
+        if v is None:
+            continue
+        if isinstance(v, bool):
+            parts.append(f"{k.replace('_', ' ')} {'on' if v else 'off'}")
+        elif isinstance(v, float) and k.endswith("_deg"):
+            parts.append(f"{k[:-4]} {v:.3f} deg")
+        elif isinstance(v, float) and k.endswith("_hz"):
+            parts.append(f"{k[:-3].replace('_', ' ')} {v:.3f} Hz")
+        elif isinstance(v, float):
+            parts.append(f"{k.replace('_', ' ')} {v:.6g}")
+        elif isinstance(v, list) and len(v) > 3:
+            parts.append(f"{k.replace('_', ' ')}: {len(v)} ({v[0]} .. {v[-1]})")
+        elif isinstance(v, list):
+            parts.append(f"{k.replace('_', ' ')}: {', '.join(map(str, v))}")
+        else:
+            parts.append(f"{k.replace('_', ' ')} {v}")
+    return "operating point: " + ", ".join(parts)
 
 
 def _median(a):
@@ -199,5 +228,34 @@ def margin_lines(doc: dict) -> list[str]:
         lines.append(f"Rank: T resolves {rank.get('effective_rank')} of "
                      f"{len(rank.get('singular_values', []))} control directions (SNR >= "
                      f"{rank.get('snr_min')}); not used: "
-                     + "; ".join(d["combination"] for d in rank["dropped"]))
+                     + "; ".join(_named_direction(d) for d in rank["dropped"]))
+        if any(_blade_pattern(d.get("direction")) for d in rank["dropped"]):
+            lines.append("  (the rotor makes no 1/rev hub force from collective or differential "
+                         "blade offsets, so the balance cannot measure them: the controller "
+                         "leaves them alone)")
     return lines
+
+
+#: Blade-offset patterns a 4-bladed rotor turns into no 1/rev hub force, by name.
+_NO_1P_PATTERNS = {"collective pattern (every blade alike)": (1.0, 1.0, 1.0, 1.0),
+                   "differential pattern (alternate blades opposite)": (1.0, -1.0, 1.0, -1.0)}
+
+
+def _blade_pattern(direction) -> str | None:
+    """The name of the pattern a dropped direction of blade offsets is (within 25 deg)."""
+    if not (isinstance(direction, list) and len(direction) == 4):
+        return None
+    d = np.asarray(direction, float)
+    norm = float(np.linalg.norm(d))
+    if not norm > 0:
+        return None
+    for name, pat in _NO_1P_PATTERNS.items():
+        p = np.asarray(pat)
+        if abs(float(d @ p)) / (norm * float(np.linalg.norm(p))) >= np.cos(np.radians(25.0)):
+            return name
+    return None
+
+
+def _named_direction(d: dict) -> str:
+    name = _blade_pattern(d.get("direction"))
+    return f"the {name}, {d['combination']}" if name else str(d.get("combination"))

@@ -17,7 +17,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["DemoResult", "run_demo", "DEMOS"]
+__all__ = ["DemoResult", "run_demo", "DEMOS", "THRUST_TOL_PCT", "acceptance"]
+
+#: The one acceptance rule's thrust tolerance: REACHED needs the mean thrust within this
+#: of the baseline, %, in every mode that holds thrust (the paper's tracking test 2).
+THRUST_TOL_PCT = 1.0
 
 #: The two demos: scenario and loop settings, and the paper's figure to reach.
 DEMOS = {
@@ -25,7 +29,7 @@ DEMOS = {
         "scenario": "paper-hover-tracking", "mode": "tracking", "limit": 0.3,
         "ident_points": 10, "steps": 3, "signals": ["Z1", "Z2", "Z3", "Z4"], "harmonic": 1,
         "hub": False, "thrust_compensation": True, "thrust": "hold", "revs": 64,
-        "goal_pct": 94.2, "thrust_tol_pct": 1.0, "goal_signal": "mean",
+        "goal_pct": 94.2, "goal_signal": "mean", "thrust_free_because": None,
     },
     "hhc": {
         # 1.5 deg: the exact-T optimum of the S4 rows lies inside it (4/rev amplitude
@@ -34,7 +38,12 @@ DEMOS = {
         "scenario": "hart2-forward-flight", "mode": "hhc", "limit": 1.5,
         "ident_points": 20, "steps": 3, "signals": ["Fz", "Mx", "My"], "harmonic": 4,
         "hub": True, "thrust_compensation": False, "thrust": "free", "revs": 32,
-        "goal_pct": 90.0, "thrust_tol_pct": None, "goal_signal": "Fz",
+        "goal_pct": 90.0, "goal_signal": "Fz",
+        # docs/loop.md "The demo's verdict": the loop's T has only the controlled 4/rev
+        # rows, no Fz.0 row, so the controller cannot hold thrust, and the feed-forward
+        # compensation acts on blade offsets only; the paper's S4 figure is Fz 4/rev alone
+        "thrust_free_because": "HHC mode does not hold thrust: T has no mean-thrust row "
+                               "(docs/loop.md)",
     },
 }
 
@@ -174,13 +183,10 @@ def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: in
         loop = run_loop(settings(rig, wd, tmatrix=tfile), on_event=on_event)
     red = _goal_reduction(loop, cfg["goal_signal"])
     thrust_pct = loop.steps[-1].thrust_change_pct if loop.steps else float("nan")
-    ok = red >= cfg["goal_pct"]
-    if cfg["thrust_tol_pct"] is not None:
-        ok = ok and abs(thrust_pct) <= cfg["thrust_tol_pct"]
+    ok, thrust_txt = acceptance(cfg, red, thrust_pct)
     what = ("mean 1/rev Z force" if kind == "tracking" else f"{cfg['goal_signal']} 4/rev")
     paper = (f"the paper: {cfg['goal_pct']} % in three steps, thrust within 1 %" if kind == "tracking"
              else f"the paper's S4 simulation: Fz 4/rev down {cfg['goal_pct']:.0f} %")
-    thrust_txt = f", thrust {thrust_pct:+.2f} %" if thrust_pct == thrust_pct else ""
     verdict = (f"{'REACHED' if ok else 'NOT REACHED'}: {what} down {red:.1f} % after "
                f"{len(loop.steps)} step(s){thrust_txt} ({paper})")
     res = DemoResult(workdir=str(wd), kind=kind, loop=loop, reached=bool(ok), verdict=verdict,
@@ -202,6 +208,40 @@ def run_demo(workdir=None, *, hhc: bool = False, speed: float = 1000.0, seed: in
             res.notes.append(f"plots and report skipped: {exc} (pip install 'hhcctl[plots]')")
     res.elapsed_s = time.monotonic() - t0
     return res
+
+
+def acceptance(cfg: dict, reduction_pct: float, thrust_change_pct: float) -> tuple[bool, str]:
+    """The one rule for REACHED, in every mode.
+
+    The goal signal down by at least the paper's figure, and the mean thrust within
+    :data:`THRUST_TOL_PCT` of the baseline, unless the mode says why it does not hold
+    thrust (``cfg["thrust_free_because"]``, written in docs/loop.md); the verdict then
+    prints the thrust change with that reason instead of judging it.
+
+    Parameters
+    ----------
+    cfg : dict
+        One of :data:`DEMOS`.
+    reduction_pct : float
+        Of the goal signal, %.
+    thrust_change_pct : float
+        Final step against the baseline, % (NaN when unknown).
+
+    Returns
+    -------
+    (bool, str)
+        Reached, and the verdict's thrust clause (``", thrust +0.42 %"``).
+    """
+    ok = reduction_pct >= cfg["goal_pct"]
+    known = thrust_change_pct == thrust_change_pct
+    why_free = cfg.get("thrust_free_because")
+    if why_free:
+        return ok, (f", thrust {thrust_change_pct:+.2f} % (not judged: {why_free})" if known else "")
+    within = known and abs(thrust_change_pct) <= THRUST_TOL_PCT
+    if not known:
+        return False, ", thrust change unknown"
+    return ok and within, (f", thrust {thrust_change_pct:+.2f} %"
+                           + ("" if within else f" (outside {THRUST_TOL_PCT:g} %)"))
 
 
 def _demo_limits(cfg):

@@ -34,9 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
+from hhcctl import __version__
 from hhcctl.atomic_files import write_json_atomic
 from hhcctl.controls import gamma_from_controls
 from hhcctl.errors import HhcctlError, InputError, RefusedError
+from hhcctl.hil.keys import key_fingerprint, load_key
+from hhcctl.pipelines.tmatrix import amplitude_noise_floor
 
 __all__ = ["LoopSettings", "LoopResult", "StepOutcome", "run_loop", "measure"]
 
@@ -458,7 +461,11 @@ class _Run:
             verdict = _verdict(rr.path, s)
             if verdict.steady and rr.settled:
                 break
-            self.on_event("unsteady", f"{tag}: not steady ({'; '.join(verdict.unsteady()) or 'rig did not settle'}), recording again")
+            why = '; '.join(verdict.unsteady()) or 'rig did not settle'
+            self.log("recording_unsteady", phase=phase, index=index, attempt=attempt,
+                     path=f"recordings/{out.name}", reason=why,
+                     retry=attempt < s.max_records)
+            self.on_event("unsteady", f"{tag}: not steady ({why}), recording again")
         entry = self.log("recording", phase=phase, index=index, path=f"recordings/{out.name}",
                          analysis=f"analysis/{apath.name}", sha256=rr.sha256,
                          controls=res.controls, steady=bool(verdict.steady and rr.settled),
@@ -582,9 +589,19 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
         "harmonic": s.harmonic, "steps": s.steps, "target_pct": s.target_pct,
         "auto_approve": s.auto_approve, "ident_points": s.ident_points,
         "thrust_compensation": s.thrust_compensation,
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}}
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "software": f"hhcctl {__version__}", "key_fingerprint": _fingerprint(s.key)}}
     write_json_atomic(run_file, doc)
     return s, run_id
+
+
+def _fingerprint(key_path) -> str | None:
+    """The run's key fingerprint for run.json (None when the key cannot be read here: the
+    run then fails on its first request with the key's own error)."""
+    try:
+        return key_fingerprint(load_key(key_path)) if key_path else None
+    except InputError:
+        return None
 
 
 def _drive(run: _Run, resume: bool) -> LoopResult:
@@ -678,13 +695,21 @@ def _verify_journaled_files(run: _Run) -> None:
                            "refusing to resume", str(tpath))
 
 
+def _journal_zeroed(run: _Run, before_what: str, before: dict, why: str) -> None:
+    """Journal (and say) that the rig's dynamic inputs were set to zero, and from what."""
+    run.log("controls_zeroed", before=before_what, previous=before, reason=why)
+    run.on_event("note", f"rig inputs set to zero before the {before_what}: {why}")
+
+
 def _baseline(run: _Run) -> None:
     """Dynamic inputs to zero under the run's thrust-compensation setting (T differs with
     and without it, so every point of a run shares it), then the baseline recording."""
     s = run.s
     if ("baseline", 0) not in run.done:
-        run.set_controls([0.0] * len(_gamma_from(run.client.status().controls, s.mode)),
-                         "baseline")
+        before = run.client.status().controls
+        run.set_controls([0.0] * len(_gamma_from(before, s.mode)), "baseline")
+        _journal_zeroed(run, "baseline", before, "the baseline is recorded with every dynamic "
+                        "input at zero")
     base = run.record_point("baseline", 0, "000-baseline")
     run.on_event("baseline", f"baseline: {amps_text(base, s.harmonic)}", entry=base)
 
@@ -718,7 +743,7 @@ def _identification(run: _Run) -> None:
         q = tm.quality if hasattr(tm, "quality") else {}
         run.log("identified", tmatrix="T.json", version_file=_t_name(0), sha256=digest,
                 quality=_plain(q))
-        run.on_event("identified", _describe_quality(q), quality=q)
+        run.on_event("identified", _describe_quality(q, _unit_of(tm)), quality=q)
 
 
 def _steps(run: _Run) -> None:
@@ -738,7 +763,10 @@ def _steps(run: _Run) -> None:
     if k0 == 1 and s.steps and run.find("pushed", step=1) is None:
         # As in the paper: all dynamic inputs back to zero before the controller starts,
         # so the rig applies what the first proposal starts from (the baseline's state).
+        before = run.client.status().controls
         run.set_controls([0.0] * len(_gamma_from(baseline["controls"], s.mode)), "zero")
+        _journal_zeroed(run, "step 1", before, "as in the paper, every dynamic input back to "
+                        "zero before the controller starts")
     guard = _GuardRun(run, baseline) if s.guard else None
     for k in range(k0, s.steps + 1):
         before = current
@@ -1165,13 +1193,24 @@ def _plain(x):
     return x
 
 
-def _describe_quality(q: dict) -> str:
-    """One line: points, condition of the excitation, residual against noise, LOO error."""
+def _unit_of(tm) -> str:
+    """The load unit of T's rows when they share one (else empty)."""
+    rows = tm.units.get("rows") if isinstance(getattr(tm, "units", None), dict) else None
+    units = set(rows.values()) if isinstance(rows, dict) else set()
+    return units.pop() if len(units) == 1 else ""
+
+
+def _describe_quality(q: dict, unit: str = "") -> str:
+    """One line: points, condition of the excitation, residual against noise, LOO error.
+
+    The noise floor is that of an n/rev amplitude (:func:`amplitude_noise_floor`, the
+    report's and the plot's figure), averaged (RMS) over the controlled signals; residual
+    and leave-one-out errors are per coefficient."""
     if not q:
         return "T identified"
+    u = f" {unit}" if unit else ""
 
-    def rms(key):
-        v = q.get(key)
+    def rms(v):
         if isinstance(v, dict) and v:
             return float(np.sqrt(np.mean(np.square(list(v.values())))))
         return v if isinstance(v, (int, float)) else None
@@ -1179,11 +1218,13 @@ def _describe_quality(q: dict) -> str:
     parts = [f"{q['points_used']} points"] if "points_used" in q else []
     if isinstance(q.get("condition"), (int, float)):
         parts.append(f"excitation condition {q['condition']:.3g}")
-    for key, name in (("residual_rms", "residual RMS"), ("noise_floor", "noise floor"),
-                      ("loo_rms", "leave-one-out RMS")):
-        v = rms(key)
+    for key, name in (("residual_rms", "residual RMS"), ("loo_rms", "leave-one-out RMS")):
+        v = rms(q.get(key))
         if v is not None:
-            parts.append(f"{name} {v:.3g}")
+            parts.append(f"{name} {v:.3g}{u} per coefficient")
+    nf = rms(amplitude_noise_floor(q.get("noise_floor") or {}))
+    if nf is not None:
+        parts.append(f"noise floor {nf:.3g}{u} (n/rev amplitude)")
     if q.get("outliers"):
         parts.append(f"outliers: {', '.join(map(str, q['outliers']))}")
     return "T identified: " + ", ".join(parts)

@@ -14,6 +14,7 @@ import numpy as np
 
 from hhcctl.input_files import load_json
 from hhcctl.errors import FormatError, InputError
+from hhcctl.pipelines.tmatrix import amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import HarmonicSet, load_harmonics, z_signals
 from hhcctl.reporting.workfolder import PHASES, WorkFolder, is_workfolder, read_workfolder
 
@@ -157,6 +158,7 @@ def read_tmatrix_doc(path) -> dict:
         unit = f"{us.pop()}/deg" if len(us) == 1 else "load unit/deg"
     return {"rows": list(rows), "columns": list(cols), "T": T, "std_err": se,
             "populated": [bool(x) for x in pop], "quality": dict(quality), "mode": mode,
+            "row_units": dict(units) if isinstance(units, dict) else {},
             "unit": unit, "path": str(p)}
 
 
@@ -209,31 +211,20 @@ def _mixed(hs: HarmonicSet, sigs) -> bool:
 
 
 def signal_noise_floor(quality: dict, sigs, harmonic: int) -> dict:
-    """Per signal, the amplitude of the coefficient noise identification measured.
-
-    ``quality["noise_floor"]`` holds the recording-to-recording standard deviation of each
-    row (``"Z1.1c"``, ``"Z1.1s"``); the amplitude noise of a signal is the root sum of its
-    cosine and sine rows. Signals without both rows are left out.
-    """
-    nf = (quality or {}).get("noise_floor") or {}
-    if isinstance(nf, (int, float)) and not isinstance(nf, bool):
-        # one figure for every row
-        return {sg: float(np.hypot(nf, nf)) for sg in sigs}
-    if not isinstance(nf, dict):
-        return {}
-    out = {}
-    for sg in sigs:
-        c, s = nf.get(f"{sg}.{harmonic}c"), nf.get(f"{sg}.{harmonic}s")
-        if isinstance(c, (int, float)) and isinstance(s, (int, float)):
-            out[sg] = float(np.hypot(c, s))
-    return out
+    """Per signal, the noise floor of its n/rev amplitude as identification measured it
+    (:func:`hhcctl.pipelines.tmatrix.amplitude_noise_floor`, the one definition). Signals
+    without both rows are left out."""
+    amp = amplitude_noise_floor((quality or {}).get("noise_floor") or {})
+    if "*" in amp:
+        return {sg: amp["*"] for sg in sigs}
+    return {sg: amp[f"{sg}.{harmonic}"] for sg in sigs if f"{sg}.{harmonic}" in amp}
 
 
 def _paper_curve(wf: WorkFolder, numbers, amp0: float, normalised: bool):
     """The source paper's progression on our axes, scaled to our baseline (or None)."""
-    from hhcctl.reporting.report import PAPER
+    from hhcctl.reporting.report import PAPER, paper_applies
 
-    if wf is None or wf.baseline is None:
+    if wf is None or wf.baseline is None or not paper_applies(wf):
         return None
     b = wf.baseline.number
     steps = {p.index: p.number for p in wf.steps}

@@ -29,7 +29,7 @@ __all__ = ["plot_imbalance", "plot_progression", "plot_harmonics", "plot_tmatrix
 #: File suffixes a figure can be written to (PDF through matplotlib's own PDF backend).
 FORMATS = (".png", ".svg", ".pdf")
 #: Pixels per inch of PNG output (figure sizes in inches are fixed per kind).
-DPI = 100
+DPI = 150
 
 _PHASE_STYLE = {
     # phase: (marker, colour, legend label)
@@ -210,6 +210,17 @@ def _figure(width_in: float, height_in: float):
     return fig
 
 
+def _legend_below(ax, ncol: int | None = None, fontsize: float = 9):
+    """The legend under the axes, outside the data (it never covers a point); the
+    figure's layout (tight_layout) then makes room for it."""
+    handles, labels = ax.get_legend_handles_labels()
+    if not handles:
+        return None
+    n = ncol or min(len(handles), 3)
+    return ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.13),
+                     ncol=n, fontsize=fontsize, frameon=False)
+
+
 def _save(fig, out) -> tuple[list, tuple]:
     """Write ``fig`` to every output atomically; return the paths and pixel size."""
     paths = output_paths(out)
@@ -350,7 +361,8 @@ def plot_imbalance(out, signals, c, s, azimuth_deg, *, series=None, harmonic: in
     ax.set_xlabel(f"{_order(harmonic)} cosine, {unit}")
     ax.set_ylabel(f"{_order(harmonic)} sine, {unit}")
     ax.set_title(title or f"Imbalance plot: {_order(harmonic)} of {', '.join(signals)}")
-    ax.legend(loc="lower left", fontsize=8, framealpha=0.9)
+    leg = _legend_below(ax, ncol=1)
+    leg.set_bbox_to_anchor((0.5, -0.1))
     fig.tight_layout()
     boxes = _place_labels(fig, ax, [(signals[j], c[i, j], s[i, j], col) for i, j, col in labels])
     paths, size = _save(fig, out)
@@ -392,7 +404,7 @@ def _place_labels(fig, ax, items) -> list:
 # progression (Fig. 7)
 # ------------------------------------------------------------------------------------
 def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic: int = 1,
-                     signals=None, unit: str = "N", title: str | None = None, log: bool = False,
+                     signals=None, unit: str = "N", title: str | None = None, log: bool | None = None,
                      noise_floor: float | None = None, paper=None,
                      what: str | None = None) -> ProgressionPlot:
     """Mean n/rev amplitude over the data points, marked by phase.
@@ -419,8 +431,10 @@ def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic:
         The signals averaged (for the axis label).
     unit : str
     title : str, optional
-    log : bool
-        Logarithmic amplitude axis (reductions of 90 % and more stay readable).
+    log : bool, optional
+        Logarithmic amplitude axis (reductions of 90 % and more stay readable); by default
+        on when identification points are among the data (they reach several times the
+        baseline and would squash the steps on a linear axis).
     noise_floor : float, optional
         Amplitude below which a change is noise (unit ``unit``); drawn as a band.
     paper : (numbers, amp, label), optional
@@ -442,6 +456,8 @@ def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic:
     if bad:
         raise InputError(f"progression plot: unknown phase {', '.join(bad)} "
                          f"(use {', '.join(_PHASE_STYLE)})")
+    if log is None:
+        log = "ident" in phase
     numbers = np.arange(1, P + 1) if numbers is None else np.asarray(numbers, int).reshape(-1)
     pred = np.full(P, np.nan) if predicted is None else np.asarray(predicted, float).reshape(-1)
     if numbers.size != P or pred.size != P:
@@ -453,7 +469,7 @@ def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic:
     pn = np.asarray(paper[0], float) if paper else np.empty(0)
     pa = np.asarray(paper[1], float) if paper else np.empty(0)
 
-    fig = _figure(9.0, 5.0)
+    fig = _figure(9.0, 5.6)
     ax = fig.add_subplot(1, 1, 1)
     if noise_floor is not None:
         ax.axhspan(1e-9 if log else 0.0, noise_floor, color="0.88", zorder=0,
@@ -477,7 +493,7 @@ def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic:
     for i, p in enumerate(phase):
         if p == "step" and np.isfinite(red[i]):
             ax.annotate(f"{-red[i] + 0.0:+.1f} %", (numbers[i], amp[i]), textcoords="offset points",
-                        xytext=(8, 8), ha="left", fontsize=8, color="#d62728", zorder=6)
+                        xytext=(8, 8), ha="left", fontsize=9, color="#d62728", zorder=6)
     vals = np.r_[amp, pred[has_pred], pa]
     vals = vals[np.isfinite(vals)]
     top = float(vals.max()) if vals.size else 1.0
@@ -495,9 +511,10 @@ def plot_progression(out, amp, phase, *, numbers=None, predicted=None, harmonic:
     ax.set_ylabel(f"{_order(harmonic)} amplitude ({desc}), {unit}")
     ax.set_title(title or f"Progression of the average {_order(harmonic)} amplitude")
     ax.grid(True, color="0.92", which="both")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend_below(ax, ncol=3)
     if P <= 40:
         ax.set_xticks(numbers)
+        ax.set_xlim(numbers.min() - 0.7, numbers.max() + 0.9)  # no marker on the frame
     fig.tight_layout()
     paths, size = _save(fig, out)
     return ProgressionPlot(paths=paths, size_px=size, numbers=numbers, amp=amp, phase=phase,
@@ -544,17 +561,24 @@ def plot_harmonics(out, signals, baseline, controlled, *, harmonic: int = 1, uni
     ax.bar(x - wdt / 2, b, wdt, color="#7f7f7f", label=labels[0])
     ax.bar(x + wdt / 2, k, wdt, color="#1f77b4", label=labels[1])
     for i in range(len(signals)):
-        if np.isfinite(red[i]):
-            ax.annotate(f"{-red[i]:+.1f} %", (x[i] + wdt / 2, k[i]), textcoords="offset points",
-                        xytext=(0, 3), ha="center", fontsize=8)
+        # both values written on their bars: a bar reduced to a sliver still reads
+        if np.isfinite(b[i]):
+            ax.annotate(f"{b[i]:.3g}", (x[i] - wdt / 2, b[i]), textcoords="offset points",
+                        xytext=(0, 3), ha="center", fontsize=9)
+        if np.isfinite(k[i]):
+            pct = f"\n{-red[i]:+.1f} %" if np.isfinite(red[i]) else ""
+            ax.annotate(f"{k[i]:.3g}{pct}", (x[i] + wdt / 2, k[i]), textcoords="offset points",
+                        xytext=(0, 3), ha="center", fontsize=9, color="#1f4e8c")
     ax.set_xticks(x)
     ax.set_xticklabels([f"{sg}\n[{units.get(sg, '')}]" if units.get(sg) else sg for sg in signals])
-    ax.set_ylabel(f"{_order(harmonic)} amplitude")
+    one = {units.get(sg, "") for sg in signals}
+    unit_txt = f", {one.pop()}" if len(one) == 1 and "" not in one else " (unit under each load)"
+    ax.set_ylabel(f"{_order(harmonic)} amplitude{unit_txt}")
     ax.set_title(title or f"{_order(harmonic)} loads: {labels[0]} and {labels[1]}")
     ax.grid(True, axis="y", color="0.92")
-    ax.legend(fontsize=8)
+    _legend_below(ax, ncol=2)
     top = float(np.nanmax(np.r_[b, k])) if np.isfinite(np.r_[b, k]).any() else 1.0
-    ax.set_ylim(0, 1.15 * top if top > 0 else 1.0)
+    ax.set_ylim(0, 1.2 * top if top > 0 else 1.0)
     fig.tight_layout()
     paths, size = _save(fig, out)
     return HarmonicsPlot(paths=paths, size_px=size, signals=signals, baseline=b, controlled=k,
@@ -733,7 +757,8 @@ def plot_controls(out, labels, gamma, *, steps=None, mode: str = "tracking",
         ax.set_ylabel("pitch offset, deg")
         ax.set_title(title or "Blade pitch adjustments per step, with the limits")
         ax.grid(True, axis="y", color="0.92")
-        ax.legend(fontsize=8, loc="lower right", ncol=min(m, 4))
+        _legend_below(ax, ncol=min(m, 4))
+        fig.tight_layout()
     else:
         k = n // 2
         cols = min(k, 2)
@@ -769,12 +794,14 @@ def plot_controls(out, labels, gamma, *, steps=None, mode: str = "tracking",
             ax.set_title(f"{name}: {h + 2}/rev" if name.startswith("theta_") else name, fontsize=10)
             ax.set_xlabel(f"{labels[2 * h]}, deg", fontsize=8)
             ax.set_ylabel(f"{labels[2 * h + 1]}, deg", fontsize=8)
-            ax.tick_params(labelsize=7)
+            ax.tick_params(labelsize=8)
             if h == 0:
-                ax.legend(fontsize=7, loc="lower left")
+                handles, names = ax.get_legend_handles_labels()
         fig.suptitle(title or "HHC controls per harmonic and step, inside the limit region",
                      fontsize=11)
-    fig.tight_layout()
+        # one legend for the panels, under them (never over a panel's data)
+        fig.legend(handles, names, loc="lower center", ncol=2, fontsize=9, frameon=False)
+        fig.tight_layout(rect=(0.0, 0.06, 1.0, 1.0))
     paths, size = _save(fig, out)
     return ControlsPlot(paths=paths, size_px=size, mode=mode, labels=labels, steps=steps, gamma=g,
                         limit_deg=lim if lim is not None else float("nan"), constraint=constraint,
@@ -836,12 +863,14 @@ def plot_clock(out, signals, c, s, *, steps=None, harmonic: int = 1, unit: str =
         ax.plot(t[-1:], amp[-1:, j], "*", color=col, ms=13)
         for i in range(m):
             ax.annotate(steps[i], (t[i], amp[i, j]), textcoords="offset points", xytext=(5, 4),
-                        fontsize=8, color=col)
+                        fontsize=9, color=col)
     top = float(np.nanmax(amp)) if np.isfinite(amp).any() else 1.0
     ax.set_ylim(0, 1.1 * top if top > 0 else 1.0)
     ax.set_title(title or f"{_order(harmonic)} vector per step ({unit}, phase atan2(s, c) "
                  "clockwise from 12 o'clock)", fontsize=10, pad=18)
-    ax.legend(loc="upper right", bbox_to_anchor=(1.12, 1.08), fontsize=8)
+    leg = _legend_below(ax, ncol=min(len(signals), 5))
+    if leg is not None:
+        leg.set_bbox_to_anchor((0.5, -0.06))
     fig.tight_layout()
     paths, size = _save(fig, out)
     return ClockPlot(paths=paths, size_px=size, signals=signals, steps=steps, c=c, s=s,

@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from hhcctl.atomic_files import write_bytes_atomic
-from hhcctl.controls import control_labels, gamma_from_controls
+from hhcctl.controls import control_labels, describe_limit, gamma_from_controls
 from hhcctl.errors import InputError
+from hhcctl.pipelines.tmatrix import amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import z_signals
 from hhcctl.reporting.workfolder import WorkFolder, read_workfolder
 
@@ -55,6 +56,24 @@ PAPER = {
 }
 
 
+#: The scenario each of the paper's figures belongs to: its tables are shown beside a run
+#: of that scenario only (a run on another rig or scenario is not the paper's test).
+PAPER_SCENARIOS = {"tracking": "paper-hover-tracking", "hhc": "hart2-forward-flight"}
+
+
+def paper_applies(wf: WorkFolder) -> bool:
+    """The run is the paper's test: its mode's scenario, on the emulator."""
+    return bool(wf.run) and _run_value(wf.run, "scenario") == PAPER_SCENARIOS.get(wf.mode)
+
+
+def _run_value(run: dict, key: str):
+    """A setting from run.json: the summary at the top, else the full ``settings``."""
+    if key in run:
+        return run[key]
+    nested = run.get("settings")
+    return nested.get(key) if isinstance(nested, dict) else None
+
+
 @dataclass
 class FinalTables:
     """The run's results beside the paper's.
@@ -79,6 +98,10 @@ class FinalTables:
         From the last ``step_result``.
     final_label : str
     unit : str
+    paper : bool
+        The run is the paper's test (its scenario): the paper's figures are shown beside.
+    gains : dict
+        Step k -> the step gain its proposal was computed with (1 = the full step).
     """
 
     mode: str
@@ -92,6 +115,8 @@ class FinalTables:
     final_label: str = ""
     unit: str = "N"
     units: dict = field(default_factory=dict)
+    paper: bool = False
+    gains: dict = field(default_factory=dict)
 
     @property
     def normalised(self) -> bool:
@@ -102,13 +127,14 @@ class FinalTables:
         """The three tables as plain text, paper beside ours (for a terminal)."""
         out = []
         if self.offsets:
-            if self.mode == "tracking":
+            if self.mode == "tracking" and self.paper:
                 out.append("Blade offsets, deg     paper T1   paper T3   this run")
                 for lab, p1, p3, us in self.offsets:
                     out.append(f"  {lab:<20}{_f(p1, '+.2f'):>9}{_f(p3, '+.2f'):>11}"
                                f"{_f(us, '+.3f'):>11}")
             else:
-                out.append("HHC controls, deg      this run")
+                out.append(("Blade offsets" if self.mode == "tracking" else "HHC controls")
+                           + ", deg      this run")
                 for lab, _, _, us in self.offsets:
                     out.append(f"  {lab:<20}{_f(us, '+.3f'):>9}")
         if self.reduction and self.has_paper_table2:
@@ -125,7 +151,9 @@ class FinalTables:
                 out.append(f"  {sg + ', ' + u:<14}{_f(b, '.2f'):>9}{_f(f, '.2f'):>9}"
                            f"{_f(d, '.2f'):>9}{_f(r, '.1f'):>8}")
         if self.progression:
-            if self.mode == "tracking":
+            if not self.paper:
+                paper = "not the paper's scenario: its figures are not compared"
+            elif self.mode == "tracking":
                 paper = (f"paper test 2 -{PAPER['test2']['reduction_pct_step1']}% after step 1, "
                          f"-{PAPER['test2']['reduction_pct_final']}% after step 3")
             else:
@@ -138,9 +166,11 @@ class FinalTables:
             for num, name, amp, red, pred in self.progression:
                 if name.startswith("ident"):
                     continue
+                gain = self.gains.get(int(name.split()[-1])) if name.startswith("step") else None
                 out.append(f"  point {num:>3}  {name:<10}{_f(amp, '.2f'):>10}"
                            f"{_f(-red + 0.0 if _finite(red) else None, '+.1f'):>9} %"
-                           + (f"   predicted {_f(pred, '.2f')}" if _finite(pred) else ""))
+                           + (f"   predicted {_f(pred, '.2f')}" if _finite(pred) else "")
+                           + (f"   step gain {gain:.2g}" if _finite(gain) and gain < 1 else ""))
         return "\n".join(out)
 
 
@@ -275,20 +305,25 @@ def final_tables(workdir) -> FinalTables:
     """
     wf = workdir if isinstance(workdir, WorkFolder) else read_workfolder(workdir)
     n = wf.harmonic
-    ft = FinalTables(mode=wf.mode, harmonic=n, signals=[])
+    ft = FinalTables(mode=wf.mode, harmonic=n, signals=[], paper=paper_applies(wf))
+    for e in wf.events:
+        if e.get("event") == "proposal" and _finite(e.get("step_gain")):
+            ft.gains[int(e.get("step", 0))] = float(e["step_gain"])
     fin = wf.final
     if fin is not None and fin.phase == "step":
         ft.final_label = fin.name
     g = _final_gamma(wf)
     if g is not None:
         labels = _control_labels(wf.mode, len(g))
-        if wf.mode == "tracking":
+        if wf.mode == "tracking" and ft.paper:
             p1, p3 = PAPER["table1_offsets_deg"], PAPER["table3_offsets_deg"]
             for b, (lab, v) in enumerate(zip(labels, g)):
                 ft.offsets.append((lab, p1[b] if b < 4 else None, p3[b] if b < 4 else None, v))
             ft.offsets.append(("sum", round(sum(p1), 2), round(sum(p3), 2), float(sum(g))))
         else:
             ft.offsets = [(lab, None, None, v) for lab, v in zip(labels, g)]
+            if wf.mode == "tracking":
+                ft.offsets.append(("sum", None, None, float(sum(g))))
     base = wf.baseline
     if base is not None:
         bset = wf.harmonics_of(base, n, wf.signals or None)
@@ -300,7 +335,7 @@ def final_tables(workdir) -> FinalTables:
         # progression is the mean of each signal relative to its own baseline.
         ft.unit = kinds.pop() if len(kinds) == 1 else "% of baseline"
         fset = wf.harmonics_of(fin, n, wf.signals or None) if fin is not None and fin.phase == "step" else None
-        paper = PAPER["table2"] if n == 1 else {}
+        paper = PAPER["table2"] if n == 1 and ft.paper else {}
         for s in sigs:
             b = bset.amp(s, n)
             f = fset.amp(s, n) if fset is not None else None
@@ -360,15 +395,22 @@ figure.wide figcaption { max-width: none; }
 .ok { font-weight: bold; }
 .bad { font-weight: bold; text-decoration: underline; }
 code { font-size: 12px; }
+table.story td { vertical-align: top; }
+table.header td:first-child { font-weight: bold; }
 @media print {
   @page { size: A4; margin: 14mm 12mm; }
+  #summary-page { break-after: page; page-break-after: always; }
+  table.story { font-size: 9pt; }
+  table.story tr { break-inside: avoid; page-break-inside: avoid; }
   body { margin: 0; font-size: 10.5pt; }
   h2 { break-after: avoid; page-break-after: avoid; }
   h3 { break-after: avoid; page-break-after: avoid; }
-  table, figure, .step { break-inside: avoid; page-break-inside: avoid; }
+  table:not(.story), figure, .step { break-inside: avoid; page-break-inside: avoid; }
   .plots { display: block; }
   figure { display: block; margin: 0 0 8mm 0; border: none; padding: 0; }
-  figure img, figure.wide img { width: auto; max-width: 100%; max-height: 120mm; }
+  /* every figure across the page: a half-width figure leaves half the page empty */
+  figure img, figure.wide img { width: 100%; height: auto; max-height: 125mm;
+                                object-fit: contain; }
   figcaption { max-width: none; }
   th, td { padding: 2px 6px; }
 }
@@ -413,7 +455,7 @@ def _plain(v, depth=0) -> str:
 def _offsets_html(ft: FinalTables) -> str:
     if not ft.offsets:
         return "<p>No controller step applied yet.</p>"
-    if ft.mode == "tracking":
+    if ft.mode == "tracking" and ft.paper:
         rows = [(lab, _f(p1, "+.2f"), _f(p3, "+.2f"), _f(us, "+.3f"))
                 for lab, p1, p3, us in ft.offsets]
         return _table(["control", "paper Table 1, deg", "paper Table 3, deg (thrust comp.)",
@@ -432,7 +474,8 @@ def _reduction_html(ft: FinalTables) -> str:
         rows = [(s, ft.units.get(s, ""), _f(b, ".2f"), _f(f, ".2f"), _f(d, "+.2f"), _f(r, "+.1f"))
                 for s, _, _, _, b, f, d, r in ft.reduction]
         note = (f"<p>The paper's Table 2 is for 1/rev Z forces; its HHC simulation (section "
-                f"3.2, Fig. 2) reduced Fz 4/rev by {PAPER['hhc_simulation']['reduction_pct']:.0f} %.</p>")
+                f"3.2, Fig. 2) reduced Fz 4/rev by {PAPER['hhc_simulation']['reduction_pct']:.0f} %.</p>"
+                if ft.paper else "")
         return _table(["signal", "unit", f"A_{n} baseline", f"A_{n} final", f"dA_{n}", "change, %"],
                       rows, left_cols=(0, 1)) + note
     u = ft.unit
@@ -448,16 +491,34 @@ def _reduction_html(ft: FinalTables) -> str:
         rows.append(("mean", _f(pm and pm[0], ".1f"), _f(pm and pm[1], ".1f"),
                      _f(pm and 100 * pm[1] / pm[0], ".1f"), _f(mb, ".2f"), _f(mf, ".2f"),
                      _f(mf - mb, ".2f"), _f(100 * (mf - mb) / mb if mb > 0 else None, ".1f")))
+    pm = [r[3] for r in ft.reduction if _finite(r[3])]
+    note = (f"<p>Two figures of the paper's one run: Table 2 gives the change of each "
+            f"transducer's own amplitude (their mean {np.mean(pm):.1f} %, the last row), Fig. 7 "
+            f"the reduction of the mean amplitude, -{PAPER['test2']['reduction_pct_final']} % "
+            "after step 3; this run's rows are computed the same two ways.</p>") if pm else ""
     return _table(["signal", f"paper A_1 baseline, {u}", f"paper dA_1P, {u}", "paper red., %",
                    f"A_{n} baseline, {u}", f"A_{n} final, {u}", f"dA_{n}, {u}", "red., %"],
-                  rows, paper_cols=(1, 2, 3))
+                  rows, paper_cols=(1, 2, 3)) + note
 
 
 def _progression_html(ft: FinalTables) -> str:
     if not ft.progression:
         return "<p>No data point yet.</p>"
-    rows = [(num, name, _f(a, ".2f"), _f(-r + 0.0 if _finite(r) else None, "+.1f"), _f(p, ".2f"))
+    def gain(name):
+        return ft.gains.get(int(name.split()[-1])) if name.startswith("step") else None
+
+    rows = [(num, name, _f(a, ".2f"), _f(-r + 0.0 if _finite(r) else None, "+.1f"), _f(p, ".2f"),
+             _f(gain(name), ".2g"))
             for num, name, a, r, p in ft.progression]
+    small = sorted(k for k, g in ft.gains.items() if g < 1.0)
+    why = (f"<p>Step gain below 1 ({', '.join(f'step {k}: {ft.gains[k]:.2g}' for k in small)}): "
+           "the divergence guard's trust region lets a step remove only that share of the "
+           "loads the model predicts it can remove, until a step has met its prediction, so a "
+           "first step at gain 0.2 reduces the loads by about a fifth; the paper's first step "
+           "was a full one.</p>") if small else ""
+    if not ft.paper:
+        return why + _table(["point no.", "phase", _prog_head(ft), "change vs baseline, %",
+                             f"predicted, {ft.unit}", "step gain"], rows, left_cols=(1,))
     p2 = PAPER["test2"]
     p1 = PAPER["test1"]
     sim = PAPER["hhc_simulation"]
@@ -469,10 +530,13 @@ def _progression_html(ft: FinalTables) -> str:
             f"with thrust compensation -{p2['reduction_pct_step1']} % after step 1 and "
             f"-{p2['reduction_pct_final']} % after step {p2['steps']}, thrust "
             f"{p2['thrust_change_N']:+.1f} N.</p>")
-    what = (f"mean A_{ft.harmonic} / baseline, %" if ft.normalised
+    return note + why + _table(["point no.", "phase", _prog_head(ft), "change vs baseline, %",
+                                f"predicted, {ft.unit}", "step gain"], rows, left_cols=(1,))
+
+
+def _prog_head(ft: FinalTables) -> str:
+    return (f"mean A_{ft.harmonic} / baseline, %" if ft.normalised
             else f"mean A_{ft.harmonic}, {ft.unit}")
-    return note + _table(["point no.", "phase", what, "change vs baseline, %",
-                          f"predicted, {ft.unit}"], rows, left_cols=(1,))
 
 
 def _steps_html(wf: WorkFolder, ft: FinalTables | None = None) -> str:
@@ -495,10 +559,9 @@ def _steps_html(wf: WorkFolder, ft: FinalTables | None = None) -> str:
         push = wf.pushed.get(k)
         gamma = prop.get("gamma_deg")
         g = ", ".join(_f(x, "+.3f") for x in gamma) if isinstance(gamma, list) else "-"
-        thrust_pred = (prop.get("thrust") or {}).get("predicted_change_N")
         rows.append((k, g, _f(pred.get("reduction_pct", res.get("predicted_reduction_pct")), ".1f"),
                      a, "yes" if push else "no", _f(res.get("mean_amp"), ".2f"),
-                     _f(res.get("reduction_pct"), ".1f"), _f(thrust_pred, "+.1f"),
+                     _f(res.get("reduction_pct"), ".1f"), _thrust_predicted(prop),
                      _f(res.get("thrust_change_N"), "+.1f")))
         if mixed:
             # N and N*m: no "mean amplitude" column (the table above gives each signal)
@@ -512,6 +575,17 @@ def _steps_html(wf: WorkFolder, ft: FinalTables | None = None) -> str:
         heads = heads[:5] + heads[6:]
     table = _table(heads, rows, left_cols=(1, 3))
     return table + "".join(details)
+
+
+def _thrust_predicted(prop: dict) -> str:
+    """The predicted thrust change, N: T's Fz.0 row's figure, else 0 where the proposal held
+    thrust by the zero-sum of the offsets (the thrust to first order), else unknown."""
+    th = prop.get("thrust") or {}
+    if _finite(th.get("predicted_change_N")):
+        return _f(th["predicted_change_N"], "+.1f")
+    if th.get("policy") == "hold":
+        return "0 (held: offsets sum to 0)" if prop.get("mode") == "tracking" else "0 (held)"
+    return "-" if th.get("policy") is None else f"not predicted ({th['policy']})"
 
 
 def _step_detail(k: int, prop: dict, prop_path, push) -> str:
@@ -529,7 +603,8 @@ def _step_detail(k: int, prop: dict, prop_path, push) -> str:
     th = prop.get("thrust") or {}
     limit_txt = "-"
     if lim:
-        limit_txt = f"{_f(lim.get('delta_deg'), 'g')} deg, {lim.get('constraint', '?')} region"
+        limit_txt = describe_limit(prop.get("mode", ""), lim.get("constraint", "l1"),
+                                   lim.get("delta_deg"))
         if _finite(lim.get("max_step_deg")):
             limit_txt += f", at most {lim['max_step_deg']:g} deg per step"
     solver_txt = "-"
@@ -540,12 +615,12 @@ def _step_detail(k: int, prop: dict, prop_path, push) -> str:
     check_txt = "-"
     if ver:
         check_txt = (f"limits hold (largest violation {_f(ver.get('limit_violation'), '.1e')} deg); "
-                     f"KKT residual {_f(ver.get('kkt_residual'), '.1e')} ({ver.get('method', '?')})")
+                     f"optimal, checked apart from the solver (optimality-condition residual "
+                     f"{_f(ver.get('kkt_residual'), '.1e')}, {ver.get('method', '?')})")
     thrust_txt = f"{th.get('policy', '-')}" + (", compensation on" if th.get("compensation") else "")
-    if _finite(th.get("predicted_change_N")):
-        thrust_txt += f"; predicted change {th['predicted_change_N']:+.1f} N"
+    thrust_txt += f"; predicted change {_thrust_predicted(prop)} N"
     facts = [("file", Path(prop_path).name if prop_path else "-"),
-             ("integrity", _proposal_check(prop_path)),
+             ("integrity (sha256, own limits)", _proposal_check(prop_path)),
              ("limit", limit_txt),
              ("active constraints", ", ".join(map(str, prop.get("active_constraints") or [])) or "none"),
              ("thrust", thrust_txt),
@@ -560,24 +635,29 @@ def _step_detail(k: int, prop: dict, prop_path, push) -> str:
             + _table(["proposal", "value"], facts, left_cols=(0, 1)) + "</div>")
 
 
-_QUALITY_ROWS = (("residual_rms", "residual RMS"), ("noise_floor", "noise floor"),
-                 ("loo_rms", "leave-one-out RMS"))
+_QUALITY_ROWS = (("residual_rms", "fit residual RMS"),
+                 ("noise_floor", "coefficient noise (recording to recording, std)"),
+                 ("loo_rms", "leave-one-out prediction error RMS"))
 
 
 def _ident_html(wf: WorkFolder) -> str:
     out = []
     q = dict(wf.quality)
     tpath = wf.tmatrix
+    row_units: dict = {}
     if tpath and Path(tpath).is_file():
         from hhcctl.reporting.plot_data import read_tmatrix_doc
 
         try:
             d = read_tmatrix_doc(tpath)
             q = {**d["quality"], **q}
+            row_units = d.get("row_units") or {}
             n_pop = sum(d["populated"])
-            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(d['rows'])} rows x "
-                       f"{len(d['columns'])} columns, {n_pop} populated; "
-                       f"{len(wf.idents)} identification points.</p>")
+            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(d['rows'])} loads "
+                       f"(rows) by {len(d['columns'])} controls (columns), "
+                       + (f"all {n_pop} identified" if n_pop == len(d["columns"]) else
+                          f"{n_pop} of them identified")
+                       + f"; {len(wf.idents)} identification points.</p>")
         except InputError as exc:
             out.append(f"<p class=\"bad\">T file unreadable: {_e(exc)}</p>")
     else:
@@ -588,9 +668,17 @@ def _ident_html(wf: WorkFolder) -> str:
     rows_ = sorted({r for d in per_row.values() for r in d}, key=lambda r: list(
         next(iter(per_row.values()))).index(r) if per_row and r in next(iter(per_row.values())) else 0)
     if rows_:
-        out.append(_table(["row"] + [f"{name} (load unit)" for key, name in _QUALITY_ROWS if key in per_row],
-                          [(r, *[_f(per_row[key].get(r), ".3g") for key, _ in _QUALITY_ROWS if key in per_row])
-                           for r in rows_]))
+        out.append(_table(["row", "unit"] + [name for key, name in _QUALITY_ROWS if key in per_row],
+                          [(r, row_units.get(r, "-"),
+                            *[_f(per_row[key].get(r), ".3g") for key, _ in _QUALITY_ROWS if key in per_row])
+                           for r in rows_], left_cols=(0, 1)))
+    amp_floor = amplitude_noise_floor(q.get("noise_floor") or {})
+    if amp_floor and "*" not in amp_floor:
+        out.append("<p>Noise floor of each n/rev amplitude, the root sum of squares of its "
+                   "cosine and sine rows (the figure the console, <code>tmatrix show</code> and "
+                   "the progression plot give): "
+                   + ", ".join(f"{_e(k)} {_f(v, '.3g')} {_e(row_units.get(k + 'c', ''))}".rstrip()
+                               for k, v in amp_floor.items()) + ".</p>")
     facts = list(scalar_rows)
     if _finite(q.get("points_used")):
         facts.append(("points used", f"{int(q['points_used'])}"))
@@ -673,6 +761,148 @@ def _settings_html(run: dict) -> str:
         if k not in known and not isinstance(v, (dict, list)):
             rows.append((k.replace("_", " "), _setting_value(k, v, "")))
     return _table(["setting", "value"], rows, left_cols=(0, 1))
+
+
+def _header_html(wf: WorkFolder, generated_utc: str) -> str:
+    """The record's header: what ran, on what, with which key, when, and how."""
+    from hhcctl import __version__
+
+    run = wf.run
+    scen = _run_value(run, "scenario")
+    rig = _run_value(run, "rig")
+    where = (f"emulated META rig, scenario {scen}" + (f", at {rig}" if rig else "")) if scen \
+        else (f"rig at {rig}" if rig else "-")
+    fp = _run_value(run, "key_fingerprint")
+    thrust = _run_value(run, "thrust")
+    comp = _run_value(run, "thrust_compensation")
+    approve = _run_value(run, "auto_approve")
+    rows = [
+        ("run", f"{_run_value(run, 'run_id') or '-'} in {Path(wf.path).name}"),
+        ("software", f"{_run_value(run, 'software') or 'not recorded (before 0.1.0)'} ran the "
+                     f"loop; hhcctl {__version__} wrote this report"),
+        ("rig", where),
+        ("rig key fingerprint", fp or "not recorded"),
+        ("started / report written", f"{_run_value(run, 'started_utc') or '-'} / {generated_utc}"),
+        ("mode and controlled loads", f"{wf.mode}: {', '.join(wf.signals) or '-'} at "
+                                      f"{wf.harmonic}/rev"),
+        ("limit", describe_limit(wf.mode, _run_value(run, "constraint") or "l1",
+                                 _run_value(run, "limit_deg"))),
+        ("thrust", f"{thrust or '-'}" + (", compensation on" if comp else ", compensation off")),
+        ("points", f"{_run_value(run, 'ident_points') or '-'} identification points, at most "
+                   f"{_run_value(run, 'steps') or '-'} controller steps, "
+                   f"{_run_value(run, 'revs') or '-'} revolutions each"),
+        ("approval", "automatic (closed loop)" if approve else
+         f"operator at each step ({_run_value(run, 'operator') or '-'})"),
+    ]
+    return _table(["record", "value"], rows, left_cols=(0, 1), cls="header")
+
+
+def _gamma_text(g) -> str:
+    return ("[" + ", ".join(_f(x, "+.3f") for x in g) + "] deg") if isinstance(g, list) else "-"
+
+
+def _story_line(e: dict, wf: WorkFolder) -> tuple[str, str] | None:
+    """One journal event as (what, words), or None for bookkeeping a reader need not see."""
+    ev = e.get("event")
+    k = e.get("step")
+    if ev == "start":
+        return "start", "loop started"
+    if ev == "lock_taken_over":
+        return "lock", f"took over the work folder from pid {e.get('pid')}, which had died"
+    if ev == "watchdog_armed":
+        return "watchdog", (f"rig watchdog armed: the rig ramps its inputs to zero if the loop "
+                            f"is silent for {_f(e.get('timeout_s'), 'g')} s")
+    if ev == "controls_zeroed":
+        return "zero", (f"rig inputs set to zero before the {e.get('before', '?')}: "
+                        f"{e.get('reason', '')}")
+    if ev == "schedule":
+        pts = e.get("points_deg") or []
+        return "schedule", f"{len(pts)} random identification points drawn (seed {e.get('seed')})"
+    if ev == "recording_unsteady":
+        again = "recorded again" if e.get("retry") else "no tries left: the last one is used"
+        return "retry", (f"{Path(str(e.get('path', '?'))).name} not steady ({e.get('reason', '')}); "
+                         f"{again}")
+    if ev == "recording":
+        ph, idx = e.get("phase"), e.get("index")
+        name = {"baseline": "baseline", "ident": f"identification point {idx}",
+                "step": f"step {idx}", "revert": f"revert after step {idx}"}.get(ph, str(ph))
+        units = set((e.get("units") or {}).values())
+        u = f" {units.pop()}" if len(units) == 1 else ""
+        ok = "steady" if e.get("steady") else "NOT steady (used anyway)"
+        thrust = f", thrust {_f(e.get('thrust_N'), '.1f')} N" if _finite(e.get("thrust_N")) else ""
+        return "recording", (f"{name}: {Path(str(e.get('path', '?'))).name}, {ok}, mean "
+                             f"{wf.harmonic}/rev amplitude {_f(e.get('mean_amp'), '.2f')}{u}{thrust}")
+    if ev == "identified":
+        q = e.get("quality") or {}
+        src = f" from {Path(str(e['source'])).name}" if e.get("source") else ""
+        return "T", (f"T identified{src} ({e.get('version_file', 'T.json')}): "
+                     f"{q.get('points_used', '?')} points used"
+                     + (f", {len(q['excluded'])} left out" if q.get("excluded") else ""))
+    if ev == "proposal":
+        gain = e.get("step_gain")
+        g = f", step gain {gain:.2g}" if _finite(gain) and gain < 1 else ""
+        return f"step {k}", (f"proposal {Path(str(e.get('path', '?'))).name}: "
+                             f"{_gamma_text(e.get('gamma_deg'))}, predicted "
+                             f"{_f(e.get('predicted_reduction_pct'), '.1f')} % lower loads{g}")
+    if ev == "revert_proposal":
+        return f"step {k}", (f"revert proposal {Path(str(e.get('path', '?'))).name}: "
+                             f"{_gamma_text(e.get('gamma_deg'))} ({e.get('reason', '')})")
+    if ev == "approval":
+        who = "automatically" if e.get("auto") else f"by {e.get('operator', '?')}"
+        what = f"revert {e['revert']}" if e.get("revert") else f"step {k}"
+        return what, ("approved " if e.get("approved") else "REFUSED ") + who
+    if ev == "approval_void":
+        return f"step {k}", "the proposal file changed after approval: asked again"
+    if ev == "pushed":
+        what = f"revert {e['revert']}" if e.get("revert") else f"step {k}"
+        return what, (f"pushed to the rig as command {e.get('command_id', '?')}, rig "
+                      f"acknowledged")
+    if ev == "step_result":
+        return f"step {k}", (f"verdict: mean amplitude {_f(e.get('mean_amp'), '.2f')}, "
+                             f"{_f(e.get('reduction_pct'), '.1f')} % below the baseline "
+                             f"(predicted {_f(e.get('predicted_reduction_pct'), '.1f')} %)"
+                             + (f", thrust {_f(e.get('thrust_change_N'), '+.1f')} N"
+                                if _finite(e.get("thrust_change_N")) else ""))
+    if ev == "t_updated":
+        c = e.get("correction") or {}
+        corr = (f": phase {_f(c.get('phase_deg'), '+.1f')} deg, gain x{_f(c.get('gain'), '.3f')}"
+                if c else "")
+        # the journal's "explained" is the share of the measured change T's update left
+        # unexplained (the console prints it so)
+        ex = e.get("explained")
+        return f"step {k}", (f"T updated from the step ({e.get('version_file', '?')}){corr}"
+                             + (f"; {_f(100 * ex, '.1f')} % of the change left unexplained"
+                                if _finite(ex) else ""))
+    if ev == "guard":
+        d = e.get("decision") or {}
+        act = d.get("action", "?")
+        words = {"continue": "continue", "revert": "REVERT to the best recording so far",
+                 "stop": "STOP"}.get(act, act)
+        return f"step {k}", f"divergence guard: {words} ({d.get('reason', '')})"
+    if ev == "watchdog_disarmed":
+        return "watchdog", f"rig watchdog disarmed after {e.get('heartbeats', '?')} heartbeats"
+    if ev == "watchdog_left_armed":
+        return "watchdog", ("run ended without a stop: the rig watchdog stays armed and ramps "
+                            "the inputs to zero")
+    if ev == "stop":
+        return "stop", f"stopped: {e.get('reason', '?')}" + (f" ({e['message']})" if e.get("message") else "")
+    if ev == "torn_line_dropped":
+        return "journal", "a line torn by a crash was cut off (its action was done again)"
+    return None
+
+
+def _story_html(wf: WorkFolder) -> str:
+    """Every step of the run, in order, read from the journal."""
+    rows = []
+    for e in wf.events:
+        line = _story_line(e, wf)
+        if line is not None:
+            t = str(e.get("time_utc", ""))
+            rows.append((t[11:19] if len(t) >= 19 else t, *line))
+    if not rows:
+        return "<p>The journal is empty.</p>"
+    return _table(["time (UTC)", "what", "what happened"], rows, left_cols=(0, 1, 2),
+                  cls="story")
 
 
 def _summary(wf: WorkFolder, ft: FinalTables) -> str:
@@ -765,20 +995,32 @@ def write_report(workdir, out_html, *, plots_dir=None) -> ReportResult:
             data = base64.b64encode(Path(res.paths[0]).read_bytes()).decode("ascii")
             figs.append((kind, data))
 
+    from hhcctl.journal import utc_now
+
     title = f"hhcctl loop report: {Path(wf.path).name}"
+    paper_note = ("" if ft.paper else
+                  "<p>Not the source paper's scenario: the paper's figures are not shown beside "
+                  "this run.</p>")
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>",
+        '<section id="summary-page">',
         f"<h1>{_e(title)}</h1>",
-        f"<p>Work folder <code>{_e(wf.path)}</code>, started {_e(wf.run.get('started_utc', '-'))}.</p>",
+        f'<p class="where">Work folder <code>{_e(wf.path)}</code>.</p>',
+        _header_html(wf, utc_now()),
         _summary(wf, ft),
-        '<h2 id="offsets">Blade offsets (paper Tables 1 and 3 beside this run)</h2>'
+        paper_note,
+        ('<h2 id="offsets">Blade offsets (paper Tables 1 and 3 beside this run)</h2>'
+         if ft.paper else '<h2 id="offsets">Final blade offsets</h2>')
         if wf.mode == "tracking" else '<h2 id="offsets">Final controls</h2>',
         _offsets_html(ft),
         f'<h2 id="reduction">Reduction of the {ft.harmonic}/rev amplitudes per signal'
         + (' (paper Table 2 beside this run)</h2>' if ft.has_paper_table2 else '</h2>'),
         _reduction_html(ft),
+        "</section>",
+        '<h2 id="story">What happened, in order (from the journal)</h2>',
+        _story_html(wf),
         '<h2 id="plots">Plots</h2><div class="plots">',
     ]
     for kind, data in figs:
