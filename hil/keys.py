@@ -16,7 +16,7 @@ from hhcctl.atomic_files import check_output_path, replacing
 from hhcctl.errors import InputError
 from hhcctl.input_files import require_regular_file
 
-__all__ = ["KEY_SIZE", "generate_key", "load_key", "key_fingerprint"]
+__all__ = ["KEY_SIZE", "generate_key", "load_key", "key_id"]
 
 KEY_SIZE = 32
 
@@ -79,21 +79,11 @@ def load_key(path) -> bytes:
     return key
 
 
-def key_fingerprint(key: bytes) -> str:
-    """A short name of a key that says which key signed a run, and nothing about the key.
+def key_id(key: bytes) -> str:
+    """A key's public fingerprint: 16 hex digits of a domain-separated SHA-256.
 
-    The first 64 bits of a SHA-256 over a fixed label and the key, in four groups
-    (``3f2a-9c41-07be-d5e8``); a report or journal can print it where the key itself must
-    never appear. Two runs with one fingerprint were signed with the same key.
-
-    Parameters
-    ----------
-    key : bytes
-        From :func:`load_key`.
-
-    Returns
-    -------
-    str
+    Safe to write down (a journal names the key a run was started with, so that a resume
+    with another key is refused before it sends anything); it reveals nothing usable of
+    the key itself.
     """
-    h = hashlib.sha256(b"hhcctl rig key fingerprint\0" + bytes(key)).hexdigest()[:16]
-    return "-".join(h[i:i + 4] for i in range(0, 16, 4))
+    return hashlib.sha256(b"hhcctl rig key id\0" + bytes(key)).hexdigest()[:16]

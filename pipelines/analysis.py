@@ -26,19 +26,23 @@ What it does, in order:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from hhcctl.errors import InputError
 from hhcctl.formats.opening import open_recording
 from hhcctl.formats.recording import Recording
-from hhcctl.pipelines.harmonics import block_coefficients, check_orders, tone_leakage
+from hhcctl.pipelines.harmonics import (DFT_MAX_ORDERS, check_orders, dft_matrix,
+                                        revolution_coefficients, tone_leakage)
 from hhcctl.pipelines import stationarity
 
 __all__ = ["analyze", "AnalysisResult", "HarmonicStats", "Interference", "steady_verdict",
            "line_test", "parse_settle", "HUB_LOADS", "parse_label",
-           "overall_steady", "drift_message"]
+           "overall_steady", "drift_message", "clock_position", "round_se", "round_to_se",
+           "se_decimals"]
 
 #: Hub loads selected by ``hub=True`` (Mz, rotor torque, is no control target).
 HUB_LOADS = ("Fx", "Fy", "Fz", "Mx", "My")
@@ -50,6 +54,12 @@ class HarmonicStats:
     """Window statistics of one signal's n/rev coefficients (unit of the signal).
 
     For n = 0, ``c`` is the mean and ``s`` is 0.
+
+    ``se_c``/``se_s`` are std / sqrt(count), as if the revolutions were independent; the
+    ``*_eff`` standard errors and those of amplitude and phase use the effective sample
+    size of the steady verdict (count / tau_int, the revolutions' autocorrelation allowed
+    for; docs/analysis.md). Phase (deg, [0, 360)) and clock position: the n/rev component
+    is ``amp cos(n psi - phase)`` (docs/analysis.md); both NaN/"" for n = 0.
     """
 
     c: float
@@ -60,6 +70,13 @@ class HarmonicStats:
     se_c: float
     se_s: float
     count: int
+    phase_deg: float = float("nan")
+    clock: str = ""
+    ess: float = float("nan")
+    se_c_eff: float = float("nan")
+    se_s_eff: float = float("nan")
+    se_amp: float = float("nan")
+    se_phase_deg: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -158,6 +175,14 @@ class AnalysisResult:
     channels : list of dict
         The header entries (name, unit, kind, azimuth_deg, ...) of the channels analysed,
         so that a consumer can lay transducers out without the recording.
+    amp, phase_deg : ndarray, shape (K, N_signals)
+        Amplitude of the window means (|c| for n = 0) and phase in degrees, [0, 360)
+        (NaN for n = 0): the n/rev component is ``amp cos(n psi - phase)``.
+        :func:`clock_position` gives the clock reading of a phase.
+    se_c_eff, se_s_eff, se_amp, se_phase_deg : ndarray, shape (K, N_signals)
+        Standard errors of the window-mean coefficients, amplitude and phase (deg), with
+        the effective sample size ``ess`` (the revolutions' autocorrelation allowed for;
+        the covariance of c and s enters amplitude and phase by the delta method).
     """
 
     file: str
@@ -193,15 +218,29 @@ class AnalysisResult:
     damage: dict = field(default_factory=dict)
     first_t_pulse_ns: int = 0
     channels: list = field(default_factory=list)
+    amp: np.ndarray = None
+    phase_deg: np.ndarray = None
+    se_c_eff: np.ndarray = None
+    se_s_eff: np.ndarray = None
+    se_amp: np.ndarray = None
+    se_phase_deg: np.ndarray = None
 
     # -- access ---------------------------------------------------------------------
+    @cached_property
+    def _positions(self) -> tuple[dict, dict]:
+        # One lookup table per result: a per-pair list search made every table row cost
+        # the whole table (issue 26: 62.7 s of text for 1024 orders x 13 signals).
+        return ({n: k for k, n in enumerate(self.harmonics)},
+                {sig: i for i, sig in enumerate(self.signals)})
+
     def _index(self, signal: str, n: int) -> tuple[int, int]:
-        if signal not in self.signals:
+        orders, sigs = self._positions
+        if signal not in sigs:
             raise InputError(f"signal {signal!r} was not analysed (have {', '.join(self.signals)})",
                              self.file)
-        if n not in self.harmonics:
+        if n not in orders:
             raise InputError(f"harmonic {n} was not analysed (have {self.harmonics})", self.file)
-        return self.harmonics.index(n), self.signals.index(signal)
+        return orders[n], sigs[signal]
 
     @property
     def count(self) -> int:
@@ -211,14 +250,25 @@ class AnalysisResult:
     def stats(self, signal: str, n: int) -> HarmonicStats:
         """Window statistics of ``signal`` at order ``n``."""
         k, i = self._index(signal, n)
+        return self._stats_at(k, i)
+
+    def _stats_at(self, k: int, i: int) -> HarmonicStats:
+        n = self.harmonics[k]
         cnt = self.revolutions_used
         root = np.sqrt(cnt) if cnt else np.nan
         c, s = float(self.mean_c[k, i]), float(self.mean_s[k, i])
+        extra = {}
+        if self.se_amp is not None:
+            phase = float(self.phase_deg[k, i])
+            extra = dict(phase_deg=phase, clock=clock_position(phase),
+                         ess=float(self.ess[k, i]), se_c_eff=float(self.se_c_eff[k, i]),
+                         se_s_eff=float(self.se_s_eff[k, i]), se_amp=float(self.se_amp[k, i]),
+                         se_phase_deg=float(self.se_phase_deg[k, i]))
         return HarmonicStats(
             c=c, s=s, amp=float(np.hypot(c, s)) if n else abs(c),
             std_c=float(self.std_c[k, i]), std_s=float(self.std_s[k, i]),
             se_c=float(self.std_c[k, i] / root), se_s=float(self.std_s[k, i] / root),
-            count=cnt,
+            count=cnt, **extra,
         )
 
     def amplitude(self, signal: str, n: int) -> float:
@@ -299,19 +349,53 @@ class AnalysisResult:
     # -- output ---------------------------------------------------------------------
     def to_json(self) -> dict:
         """The ``hhcctl analyze --json`` document of this recording."""
+        # Every array to nested lists once, then one dict per pair: linear in signals x
+        # orders, with no per-pair numpy scalar conversions.
+        cnt = self.revolutions_used
+        root = math.sqrt(cnt) if cnt else math.nan
+        K, N = self.mean_c.shape
+        none = [[None] * N for _ in range(K)]
+
+        def rows(a, fn=None):
+            if a is None:
+                return none
+            v = np.asarray(a, dtype=float).tolist()
+            return v if fn is None else [[fn(x) for x in row] for row in v]
+        mc, ms, sc, ss = rows(self.mean_c), rows(self.mean_s), rows(self.std_c), rows(self.std_s)
+        ok = np.asarray(self.steady_ok, bool).tolist()
+        drift, dz = rows(self.drift), rows(self.drift_z)
+        pv, ess = rows(self.p_value, _num), rows(self.ess, _num)
+        with_se = self.se_amp is not None
+        if with_se:
+            # Rounded to what they support: standard errors to two significant digits,
+            # the phase to the decimal of its standard error (whole arrays at once).
+            ph_deg = np.asarray(self.phase_deg, float)
+            sph_deg = np.asarray(self.se_phase_deg, float)
+            ph = rows(_round_arrays(ph_deg, sph_deg), _num)
+            sph = rows(_round_arrays(sph_deg, sph_deg), _num)
+            sce = rows(_round_arrays(self.se_c_eff, self.se_c_eff), _num)
+            sse = rows(_round_arrays(self.se_s_eff, self.se_s_eff), _num)
+            sa = rows(_round_arrays(self.se_amp, self.se_amp), _num)
+            clocks = [[clock_position(x) or None for x in row] for row in ph_deg.tolist()]
         harm = {}
         for i, sig in enumerate(self.signals):
-            harm[sig] = {}
+            per = harm[sig] = {}
             for k, n in enumerate(self.harmonics):
-                st = self.stats(sig, n)
-                harm[sig][str(n)] = {
-                    "c": st.c, "s": st.s, "amp": st.amp, "std_c": st.std_c, "std_s": st.std_s,
-                    "se_c": st.se_c, "se_s": st.se_s, "count": st.count,
-                    "steady": bool(self.steady_ok[k, i]),
-                    "drift": float(self.drift[k, i]), "drift_z": float(self.drift_z[k, i]),
-                    "p_value": _num(self.p_value[k, i]) if self.p_value is not None else None,
-                    "ess": _num(self.ess[k, i]) if self.ess is not None else None,
+                c, s_ = mc[k][i], ms[k][i]
+                doc = {
+                    "c": c, "s": s_, "amp": math.hypot(c, s_) if n else abs(c),
+                    "std_c": sc[k][i], "std_s": ss[k][i],
+                    "se_c": sc[k][i] / root, "se_s": ss[k][i] / root, "count": cnt,
+                    "steady": ok[k][i], "drift": drift[k][i], "drift_z": dz[k][i],
+                    "p_value": pv[k][i], "ess": ess[k][i],
                 }
+                if with_se:
+                    doc.update({
+                        "phase_deg": ph[k][i], "clock": clocks[k][i],
+                        "se_c_eff": sce[k][i], "se_s_eff": sse[k][i],
+                        "se_amp": sa[k][i], "se_phase_deg": sph[k][i],
+                    })
+                per[str(n)] = doc
         return {
             "file": self.file,
             "test_point": self.test_point,
@@ -347,7 +431,7 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     """Analysis defaults (documented in docs/analysis.md)."""
 
     #: Bytes of float64 samples per chunk read from the file.
-    ANALYSIS_CHUNK_BYTES = 16 * 1024 * 1024
+    ANALYSIS_CHUNK_BYTES = 8 * 1024 * 1024
     #: Revolutions used for the interference search (a run of consecutive ones).
     INTERFERENCE_MAX_REVS = 64
     #: Revolutions of the local synchronous average removed before the search (0: the
@@ -370,6 +454,8 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     MAINS_MAX_REVS = 256
     #: Family-wise rate of the known-line test per recording.
     INTERFERENCE_ALPHA = 0.01
+    #: Bytes of float64 samples of the interference run read per block of channels.
+    INTERFERENCE_BLOCK_BYTES = 32 * 1024 * 1024
 
 
 def overall_steady(steady_ok, harmonics, revolutions_used: int, *, settled: bool = True,
@@ -415,10 +501,91 @@ def parse_label(label: str) -> tuple[str, int, str]:
         raise InputError(f"bad coefficient label {label!r} (use e.g. Z1.1c, Fz.4s)") from None
 
 
+def clock_position(phase_deg: float) -> str:
+    """A phase as a clock reading ``"h:mm"``: 12:00 at 0 deg, one hour per 30 deg.
+
+    The hours run with the azimuth, in the direction of rotation (conventions.md: psi
+    increases with the rotation; 12 o'clock is psi = 0, blade 1 over the tail, where the
+    1/rev pulse fires), so a 1/rev peak at psi = 90 deg reads 3:00. The minutes are
+    rounded (one minute is half a degree). "" for a NaN phase.
+    """
+    if not math.isfinite(phase_deg):
+        return ""
+    minutes = int(round((phase_deg % 360.0) * 2.0)) % 720   # 720 minutes per 360 deg
+    hours, mins = divmod(minutes, 60)
+    return f"{hours or 12}:{mins:02d}"
+
+
+def se_decimals(se: float, digits: int = 2) -> int | None:
+    """Decimals that keep ``digits`` significant digits of a standard error (None: no se).
+
+    A value is given to the same decimal as its standard error (so 130.4353 with a
+    standard error of 1.2 reads 130.4). Negative for large errors (hundreds: -1).
+    """
+    if not (math.isfinite(se) and se > 0):
+        return None
+    return digits - 1 - math.floor(math.log10(se))
+
+
+def round_se(se: float, digits: int = 2) -> float:
+    """A standard error rounded to ``digits`` significant digits (unchanged if 0 or NaN)."""
+    d = se_decimals(se, digits)
+    return se if d is None else round(se, d)
+
+
+def round_to_se(value: float, se: float, digits: int = 2) -> float:
+    """``value`` rounded to the decimal of its standard error's ``digits``-th digit."""
+    d = se_decimals(se, digits)
+    if d is None or not math.isfinite(value):
+        return value
+    return round(value, d)
+
+
+def _round_arrays(value, se, digits: int = 2) -> np.ndarray:
+    """:func:`round_to_se` of whole arrays (values without a finite, positive se kept)."""
+    value = np.asarray(value, dtype=float)
+    se = np.asarray(se, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = np.isfinite(se) & (se > 0) & np.isfinite(value)
+        d = np.where(ok, digits - 1 - np.floor(np.log10(np.where(ok, se, 1.0))), 0.0)
+        d = np.clip(d, -300, 300)
+        # Multiply by an exact power of ten for d >= 0, divide by one for d < 0: the
+        # integer then divided (multiplied) back is the nearest double to the decimal.
+        up = 10.0 ** np.abs(d)
+        r = np.where(d >= 0, np.rint(value * up) / up, np.rint(value / up) * up)
+    return np.where(ok, r, value)
+
+
+def _uncertainty(c, s, mean_c, mean_s, std_c, std_s, ess, orders):
+    """Amplitude, phase and standard errors of the window means, arrays (K, N).
+
+    The variance of a mean of R correlated revolutions is var / ESS with ESS = R / tau_int
+    the verdict's effective sample size; amplitude and phase by the delta method with the
+    c-s covariance: var A = (c^2 v_c + s^2 v_s + 2 c s v_cs) / A^2, var phi = (s^2 v_c
+    + c^2 v_s - 2 c s v_cs) / A^4 (rad^2).
+    """
+    R = c.shape[0]
+    zero = (np.asarray(orders) == 0)[:, None]
+    ess = np.where(np.isfinite(ess) & (ess > 0), ess, float(R))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cov = (((c - mean_c) * (s - mean_s)).sum(axis=0) / max(R - 1, 1)
+               if R > 1 else np.zeros_like(mean_c))
+        vc, vs, vcs = std_c ** 2 / ess, std_s ** 2 / ess, cov / ess
+        amp = np.where(zero, np.abs(mean_c), np.hypot(mean_c, mean_s))
+        a2 = mean_c ** 2 + mean_s ** 2
+        var_amp = np.where(zero, vc, (mean_c ** 2 * vc + mean_s ** 2 * vs
+                                      + 2 * mean_c * mean_s * vcs) / a2)
+        var_ph = (mean_s ** 2 * vc + mean_c ** 2 * vs - 2 * mean_c * mean_s * vcs) / (a2 * a2)
+        phase = np.where(zero, np.nan, np.degrees(np.arctan2(mean_s, mean_c)) % 360.0)
+        se_ph = np.where(zero | (a2 == 0), np.nan, np.degrees(np.sqrt(np.maximum(var_ph, 0))))
+        se_amp = np.where(~zero & (a2 == 0), np.sqrt(vc + vs), np.sqrt(np.maximum(var_amp, 0)))
+    return amp, phase, np.sqrt(vc), np.sqrt(vs), se_amp, se_ph
+
+
 def _num(x) -> float | None:
     """A float for JSON (NaN and infinity, which JSON cannot hold, as None)."""
     x = float(x)
-    return x if np.isfinite(x) else None
+    return x if math.isfinite(x) else None
 
 
 def parse_settle(value) -> str | int:
@@ -492,13 +659,14 @@ def steady_verdict(c: np.ndarray, s: np.ndarray, orders, alpha: float | None = N
 def _resolve_signals(rec: Recording, signals, hub: bool):
     """Split requested signals into channels and hub loads; the channels to read."""
     names = rec.channel_names
+    name_set = set(names)   # sets: a file of many channels costs linear time, not quadratic
     cal = None
     if signals is None:
         wanted = list(HUB_LOADS) if hub else list(names)
     else:
         wanted = list(signals) + ([l for l in HUB_LOADS if l not in signals] if hub else [])
-    loads = [s for s in wanted if s not in names and s in _ALL_LOADS]
-    unknown = [s for s in wanted if s not in names and s not in _ALL_LOADS]
+    loads = [s for s in wanted if s not in name_set and s in _ALL_LOADS]
+    unknown = [s for s in wanted if s not in name_set and s not in _ALL_LOADS]
     if unknown:
         raise InputError(f"no signal {', '.join(unknown)} (channels: {', '.join(names)}; "
                          f"hub loads: {', '.join(_ALL_LOADS)})", rec.path)
@@ -512,9 +680,10 @@ def _resolve_signals(rec: Recording, signals, hub: bool):
         if missing:
             raise InputError(f"the balance calibration has no row for {', '.join(missing)}",
                              rec.path)
-    read = [s for s in wanted if s in names]
+    read = [s for s in wanted if s in name_set]
     if loads:
-        read += [t for t in cal[1] if t not in read]
+        have = set(read)
+        read += [t for t in cal[1] if t not in have]
     return wanted, read, loads, cal
 
 
@@ -561,8 +730,23 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     """
     settle = parse_settle(settle)
     rec = source if isinstance(source, Recording) else open_recording(source)
+    # Floating-point faults are checked where they can arise (a header's absurd scale is
+    # refused at open; divisions are guarded) and the result is checked for finite
+    # values below: numpy's warnings never reach a user's stderr.
+    with np.errstate(all="ignore"):
+        return _analyze(rec, harmonics, signals, hub, revs, settle, chunk_revs,
+                        interference, alpha, on_progress)
+
+
+def _analyze(rec, harmonics, signals, hub, revs, settle, chunk_revs, interference, alpha,
+             on_progress) -> AnalysisResult:
     S = rec.samples_per_rev
-    orders = check_orders(harmonics, S)
+    try:
+        orders = check_orders(harmonics, S)
+    except InputError as exc:
+        if exc.path is not None:
+            raise
+        raise InputError(exc.reason, rec.path) from None
     wanted, read, loads, cal = _resolve_signals(rec, signals, hub)
     ch_idx = rec.channel_indices(read)
     names = rec.channel_names
@@ -591,43 +775,55 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     if used.size == 0:
         raise InputError(f"every selected revolution is excluded ({excluded})", rec.path)
 
-    # Per-revolution coefficients of the read channels, chunk by chunk.
+    # Per-revolution coefficients of the read channels, chunk by chunk: one pass over
+    # the file, memory bounded by a chunk whatever the length.
     chunk = chunk_revs or defaults.ANALYSIS_CHUNK_BYTES // max(1, 8 * S * len(ch_idx))
+    chunk = max(1, chunk)
     scale = rec.scale[ch_idx]
     offset = rec.offset[ch_idx]
     K = len(orders)
     cs = np.empty((used.size, K, len(ch_idx)))
     ss = np.empty_like(cs)
     zero = np.asarray(orders) == 0
-    for start in range(0, used.size, max(1, chunk)):
+    matrix = dft_matrix(S, orders) if K <= DFT_MAX_ORDERS else None
+    every = ch_idx == list(range(len(names)))
+    for start in range(0, used.size, chunk):
         pos = used[start:start + chunk]
-        counts = rec.source.read(pos)[:, :, ch_idx]
-        c, s = block_coefficients(counts.astype(np.float64), orders)
-        c *= scale
-        s *= scale
+        counts = rec.source.read(pos)
+        if not every:
+            counts = counts[:, :, ch_idx]
+        c, s = revolution_coefficients(counts, orders, matrix)
+        c = c * scale
+        s = s * scale
         c[:, zero, :] += offset
         cs[start:start + len(pos)] = c
         ss[start:start + len(pos)] = s
         if on_progress is not None:
             on_progress(start + len(pos), used.size)
 
-    units = {n: rec.channels[names.index(n)].unit for n in read}
+    read_pos = {n: i for i, n in enumerate(read)}
+    read_set = set(read)
+    units = {n: rec.channels[j].unit for n, j in zip(read, ch_idx)}
     # Hub loads are linear in the transducer readings, so in their coefficients too.
     sig_c, sig_s = [], []
     for sig in wanted:
-        if sig in read:
-            i = read.index(sig)
+        if sig in read_pos:
+            i = read_pos[sig]
             sig_c.append(cs[:, :, i])
             sig_s.append(ss[:, :, i])
         else:
             cal_loads, trans, C = cal
             row = C[cal_loads.index(sig)]
-            tidx = [read.index(t) for t in trans]
+            tidx = [read_pos[t] for t in trans]
             sig_c.append(cs[:, :, tidx] @ row)
             sig_s.append(ss[:, :, tidx] @ row)
             units[sig] = "N" if sig.startswith("F") else "N*m"
-    c_all = np.stack(sig_c, axis=-1)
-    s_all = np.stack(sig_s, axis=-1)
+    if wanted == read:
+        c_all, s_all = cs, ss    # the channels themselves, in order: no copy
+    else:
+        c_all = np.stack(sig_c, axis=-1)
+        s_all = np.stack(sig_s, axis=-1)
+    del sig_c, sig_s, cs, ss
     # Settling transient: judged on exactly the pairs requested, then left out of
     # everything below (statistics, verdict, interference search).
     settled = True
@@ -645,19 +841,25 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
     # test alone can take a decay for correlated noise, so it is tested for and named.
     kept = 0 if settle == "auto" else stationarity.settling_length(c_all, s_all, orders).count
     mean_c, mean_s = c_all.mean(axis=0), s_all.mean(axis=0)
+    bad = ~(np.isfinite(mean_c) & np.isfinite(mean_s)).all(axis=0)
+    if bad.any():
+        names_bad = [sig for sig, b in zip(wanted, bad) if b]
+        raise InputError(f"non-finite coefficients of {', '.join(names_bad[:5])}: the "
+                         "samples or the calibration overflow float64", rec.path)
     ddof = 1 if used.size > 1 else 0
     std_c, std_s = c_all.std(axis=0, ddof=ddof), s_all.std(axis=0, ddof=ddof)
     ok, test = steady_verdict(c_all, s_all, orders, alpha)
+    amp, phase, se_c_eff, se_s_eff, se_amp, se_phase = _uncertainty(
+        c_all, s_all, mean_c, mean_s, std_c, std_s, test.ess, orders)
 
     periods = rec.period_ns[used].astype(float)
     rotor_hz = float(1e9 / periods.mean()) if periods.size and periods.mean() > 0 else rec.nominal_hz
 
     tones, line_tests = [], []
     if interference:
-        chans = [n for n in read if n in wanted] or read
-        tones = _find_interference(rec, used, chans, orders, rotor_hz)
-        more, line_tests = _mains_lines(rec, used, chans, orders, rotor_hz, tones)
-        tones += more
+        wanted_set = set(wanted)
+        chans = [n for n in read if n in wanted_set] or read
+        tones, line_tests = _interference(rec, used, chans, orders, rotor_hz)
 
     d = rec.damage
     return AnalysisResult(
@@ -677,7 +879,9 @@ def analyze(source, harmonics=(0, 1, 2, 3, 4, 5), signals=None, hub: bool = Fals
                 "flagged_revolutions": len(d.flagged_revolutions)},
         first_t_pulse_ns=int(rec.t_pulse_ns[used[0]]),
         channels=[{"name": c.name, "unit": c.unit, "kind": c.kind, **c.meta}
-                  for c in rec.channels if c.name in read],
+                  for c in rec.channels if c.name in read_set],
+        amp=amp, phase_deg=phase, se_c_eff=se_c_eff, se_s_eff=se_s_eff, se_amp=se_amp,
+        se_phase_deg=se_phase,
     )
 
 
@@ -694,30 +898,119 @@ def _contiguous_run(rec: Recording, used: np.ndarray, max_revs: int) -> np.ndarr
     return used[a:min(b, a + max_revs)]
 
 
-def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list[Interference]:
+def _interference(rec: Recording, used, channels, orders, rotor_hz):
+    """Both interference searches from one read of one run of consecutive revolutions.
+
+    The longest run of consecutive used revolutions (at most ``MAINS_MAX_REVS``) is read
+    once, a block of channels at a time (memory bounded by ``INTERFERENCE_BLOCK_BYTES``
+    whatever the channel count): its first ``INTERFERENCE_MAX_REVS`` revolutions feed the
+    spectral search (:func:`_spectral_tones`), and the per-revolution spectra of the few
+    orders around the known lines, one DFT-matrix product, feed :func:`_mains_lines`.
+
+    Returns
+    -------
+    tones : list of Interference
+    line_tests : list of dict
+    """
+    run = _contiguous_run(rec, used, max(defaults.MAINS_MAX_REVS,
+                                         defaults.INTERFERENCE_MAX_REVS))
+    S = rec.samples_per_rev
+    r_spec = min(run.size, defaults.INTERFERENCE_MAX_REVS)
+    r_line = min(run.size, defaults.MAINS_MAX_REVS)
+    lines = _mains_frequencies(rotor_hz, r_line, S)
+    do_spec = r_spec >= defaults.INTERFERENCE_MIN_REVS
+    do_lines = r_line >= 2 * defaults.INTERFERENCE_MIN_REVS and bool(lines)
+    if not (do_spec or do_lines):
+        return [], []
+    grid = _line_grid(rotor_hz, r_line)
+    line_orders = sorted({n for f in lines for df in grid
+                          for n in _near_orders((f + df) / rotor_hz, S)}) if do_lines else []
+    col = {n: i for i, n in enumerate(line_orders)}
+    idx = rec.channel_indices(channels)
+    scale, offset = rec.scale[idx], rec.offset[idx]
+    C = len(channels)
+    per_block = max(1, defaults.INTERFERENCE_BLOCK_BYTES // (8 * max(run.size, 1) * S))
+    X = np.zeros((r_line, len(line_orders), C), complex) if do_lines else None
+    spectral = []  # (channel index, f_rev, amp, phase, snr_db, spectrum near f)
+    for a in range(0, C, per_block):
+        b = min(C, a + per_block)
+        counts = rec.counts(run[:max(r_spec, r_line)], channels[a:b])
+        if do_spec:
+            x = counts[:r_spec].astype(np.float64)
+            x *= scale[a:b]
+            x += offset[a:b]
+            for li, f_rev, amp, phase, snr in _spectral_tones(x):
+                ci = a + li
+                near = _near_orders(f_rev, S)
+                Xn = _order_spectra(counts[:r_line, :, li:li + 1], near,
+                                    scale[ci:ci + 1], offset[ci:ci + 1]) if do_lines else None
+                spectral.append((ci, f_rev, amp, phase, snr, Xn))
+        if do_lines:
+            X[:, :, a:b] = _order_spectra(counts[:r_line], line_orders, scale[a:b], offset[a:b])
+    spectral.sort(key=lambda t: t[0])  # channel order, as the search runs channel by channel
+    tones = [_tone_entry(rec, used, run, channels[ci], f_rev, amp, phase, orders, rotor_hz, snr)
+             for ci, f_rev, amp, phase, snr, _ in spectral]
+    if not do_lines:
+        return tones, []
+    more, tests = _mains_lines(rec, used, run[:r_line], channels, orders, rotor_hz,
+                               spectral, X, col, lines, grid)
+    return tones + more, tests
+
+
+def _order_spectra(counts: np.ndarray, near, scale, offset) -> np.ndarray:
+    """``numpy.fft.rfft`` of each revolution's physical samples at the orders ``near`` only.
+
+    Parameters
+    ----------
+    counts : ndarray, shape (R, S, C)
+    near : sequence of int
+    scale, offset : ndarray, shape (C,)
+
+    Returns
+    -------
+    ndarray, complex, shape (R, len(near), C)
+    """
+    S = counts.shape[1]
+    K = len(near)
+    cs = np.matmul(dft_matrix(S, near), counts.astype(np.float64))     # (R, 2K, C)
+    gain = np.where(np.asarray(near) == 0, 1.0 / S, 2.0 / S)[None, :, None]
+    Xc = cs[:, :K] * (scale / gain)
+    Xc[:, np.asarray(near) == 0] += offset * S
+    return Xc - 1j * (cs[:, K:] * (scale / gain))
+
+
+def _spectral_tones(x: np.ndarray) -> list[tuple]:
     """Non-synchronous tones on each channel, from the residual after the orders are gone.
 
     Within one revolution every signal is a sum of orders, so a tone that is not a rotor
     order can only be seen across revolutions: over a run of consecutive revolutions the
     synchronous average (every order, at every sample) is removed and the residual's
-    spectrum searched for peaks well above its median level.
+    spectrum (one long Hann-windowed rfft per channel) searched for peaks well above its
+    median level. Amplitude, phase and the coherence over the run's parts come from the
+    2 x 2 normal equations of each candidate's cosine/sine basis, summed per part in one
+    pass (the basis is orthogonal to within a bin's leakage, so this is the least-squares
+    fit to rounding).
+
+    Parameters
+    ----------
+    x : ndarray, shape (R, S, C)
+        Physical samples of R consecutive revolutions.
+
+    Returns
+    -------
+    list of (channel, f_rev, amp, phase, snr_db)
+        The tone is ``amp cos(2 pi f_rev t + phase)``, t in revolutions from the run's start.
     """
-    run = _contiguous_run(rec, used, defaults.INTERFERENCE_MAX_REVS)
-    R = run.size
-    if R < defaults.INTERFERENCE_MIN_REVS:
-        return []
-    S = rec.samples_per_rev
-    idx = rec.channel_indices(channels)
-    raw = rec.physical(run, channels)  # (R, S, C)
-    x = _remove_orders(raw)
-    flat = x.reshape(R * S, len(idx))
+    R, S, C = x.shape
     N = R * S
+    flat = _remove_orders(x).reshape(N, C)
     win = np.hanning(N)
-    spec = np.fft.rfft(flat * win[:, None], axis=0)
-    power = np.abs(spec) ** 2
+    power = np.abs(np.fft.rfft(flat * win[:, None], axis=0)) ** 2
+    parts = np.array_split(np.arange(N), defaults.INTERFERENCE_SEGMENTS)
+    starts = np.array([g[0] for g in parts])
     out = []
-    for ci, name in enumerate(channels):
-        p = power[:, ci].copy()
+    for ci in range(C):
+        p = power[:, ci]
         # Bins at whole orders are zero by construction; keep them out of the floor.
         p_orders = np.zeros(p.size, bool)
         p_orders[::R] = True
@@ -735,7 +1028,7 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
         cand = cand[np.argsort(p[cand])[::-1]][:defaults.INTERFERENCE_MAX_TONES * 4]
         taken: list[int] = []
         for b in cand:
-            if any(abs(int(b) - t) < 4 for t in taken):
+            if any(abs(int(b) - t_) < 4 for t_ in taken):
                 continue
             if len(taken) >= defaults.INTERFERENCE_MAX_TONES:
                 break
@@ -756,25 +1049,36 @@ def _find_interference(rec: Recording, used, channels, orders, rotor_hz) -> list
             fbin = b + float(np.clip(delta, -0.5, 0.5))
             f_rev = fbin / R  # cycles per revolution: N samples span R revolutions
             # Least-squares amplitude and phase at that frequency (exact for a pure tone).
-            t = np.arange(N) / S
-            basis = np.stack([np.cos(2 * np.pi * f_rev * t), np.sin(2 * np.pi * f_rev * t)], 1)
-            # The residual had its synchronous average removed: remove it from the basis
+            # The basis cos/sin(2 pi f t) is Re/Im of z = e^{i 2 pi f r} e^{i 2 pi f j/S}
+            # (an outer product: R + S exponentials, no large-argument cosines). The
+            # residual had its synchronous average removed: remove it from the basis
             # too, so the fit is exact rather than short by the tone's own average.
-            basis = _remove_orders(basis.reshape(R, S, 2)).reshape(N, 2)
-            coef, *_ = np.linalg.lstsq(basis, flat[:, ci], rcond=None)
+            # The average over revolutions acts on the revolution factor alone.
+            u = _remove_orders(np.exp(2j * np.pi * f_rev * np.arange(R))[:, None])[:, 0]
+            z = np.outer(u, np.exp(2j * np.pi * f_rev * np.arange(S) / S)).ravel()
+            y = flat[:, ci]
+            # Normal equations of each part (B_g' B_g, B_g' y_g) from three complex sums:
+            # cos.cos = (|z|^2 + Re z^2)/2, sin.sin = (|z|^2 - Re z^2)/2, cos.sin = Im z^2/2.
+            zz = np.add.reduceat(z * z, starts)
+            az = np.add.reduceat(z.real * z.real + z.imag * z.imag, starts)
+            zy = np.add.reduceat(z * y, starts)
+            bb = np.empty((starts.size, 2, 2))
+            bb[:, 0, 0] = 0.5 * (az + zz.real)
+            bb[:, 1, 1] = 0.5 * (az - zz.real)
+            bb[:, 0, 1] = bb[:, 1, 0] = 0.5 * zz.imag
+            by = np.stack([zy.real, zy.imag], axis=-1)
+            coef = np.linalg.solve(bb.sum(axis=0), by.sum(axis=0))
             # A line is coherent: every quarter of the run sees the same amplitude and
             # phase. Random modulation of the orders (recirculation) is not, however sharp
             # its periodogram peaks look.
-            seg = np.array_split(np.arange(N), defaults.INTERFERENCE_SEGMENTS)
-            z = np.array([np.linalg.lstsq(basis[g], flat[g, ci], rcond=None)[0] @ [1, -1j]
-                          for g in seg])
-            zm = z.mean()
-            if np.abs(z - zm).max() > defaults.INTERFERENCE_COHERENCE * abs(zm):
+            zc = np.linalg.solve(bb, by[..., None])[..., 0]
+            zpart = zc[:, 0] - 1j * zc[:, 1]
+            zm = zpart.mean()
+            if np.abs(zpart - zm).max() > defaults.INTERFERENCE_COHERENCE * abs(zm):
                 continue
             amp = float(np.hypot(*coef))
             phase = float(np.arctan2(-coef[1], coef[0]))
-            out.append(_tone_entry(rec, used, run, name, f_rev, amp, phase, orders, rotor_hz,
-                                   float(10 * np.log10(p[b] / floor))))
+            out.append((ci, f_rev, amp, phase, float(10 * np.log10(p[b] / floor))))
     return out
 
 
@@ -795,6 +1099,24 @@ def _tone_entry(rec, used, run, name, f_rev, amp, phase, orders, rotor_hz, snr_d
         error_mean={int(n): float(e) for n, e in zip(orders, err_mean)},
         p_value=float(p_value),
     )
+
+
+def _near_orders(f_rev: float, S: int) -> list[int]:
+    """The four orders around a line at ``f_rev`` that :func:`line_test` fits on."""
+    n0 = int(np.floor(f_rev))
+    return [n for n in range(n0 - 1, n0 + 3) if 0 <= n <= S // 2]
+
+
+def _mains_frequencies(rotor_hz: float, R: int, S: int) -> list[float]:
+    """Known lines (Hz) a run of R revolutions can tell from the orders, below Nyquist."""
+    lines = [f * k for f in defaults.MAINS_HZ for k in range(1, defaults.MAINS_HARMONICS + 1)]
+    return [f for f in lines if abs(f / rotor_hz - round(f / rotor_hz)) * R > 1.0
+            and f / rotor_hz < S / 2 - 2]
+
+
+def _line_grid(rotor_hz: float, R: int) -> np.ndarray:
+    """Frequency offsets (Hz) tried around each known line: +-1 bin in half bins."""
+    return np.arange(-2, 3) * (rotor_hz / R / 2.0)
 
 
 def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=()):
@@ -818,8 +1140,9 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
 
     Parameters
     ----------
-    X : ndarray, shape (R, S // 2 + 1, C)
-        ``numpy.fft.rfft`` over each revolution of R consecutive revolutions.
+    X : ndarray, shape (R, M, C)
+        ``numpy.fft.rfft`` over each revolution of R consecutive revolutions, at least
+        its first ``floor(f_rev) + 3`` orders (M = S // 2 + 1 for the whole spectrum).
     S : int
         Samples per revolution.
     f_rev : float
@@ -835,14 +1158,24 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
         Amplitude (unit of x), phase (the tone is ``amp cos(theta + phase)``) and the
         p-value of "no line".
     """
+    near = _near_orders(f_rev, S)
+    return _line_test_near(X[:, near, :], near, S, f_rev, phases, known)
+
+
+def _line_test_near(Xn: np.ndarray, near, S: int, f_rev, phases: np.ndarray, known=()):
+    """:func:`line_test` on the spectra ``Xn`` (R, 4, C) of the orders ``near`` only.
+
+    ``f_rev`` may be an array (F,) of frequencies sharing those orders, with ``phases``
+    (F, R): the F tests then run as one batch (the frequency grid around a known line)
+    and every result has shape (F, C).
+    """
     from scipy.special import fdtrc
 
-    R, C = X.shape[0], X.shape[2]
-    n0 = int(np.floor(f_rev))
-    near = [n for n in range(n0 - 1, n0 + 3) if 0 <= n <= S // 2]
+    single = np.ndim(f_rev) == 0
+    f_all = np.atleast_1d(np.asarray(f_rev, dtype=float))
+    ph_all = np.asarray(phases, dtype=float).reshape(f_all.size, -1)
     gain = np.where(np.asarray(near) == 0, 1.0 / S, 2.0 / S)[None, :, None]
-    Xn = X[:, near, :]
-    y = np.concatenate([Xn.real * gain, -Xn.imag * gain], axis=1)         # (R, 2K, C)
+    y = np.concatenate([Xn.real * gain, -Xn.imag * gain], axis=1)        # (R, 2K, C)
 
     def unit(f, ph):
         g1 = np.concatenate(_leak_at(f, near, S, 1.0, ph), axis=1)          # (R, 2K)
@@ -851,42 +1184,54 @@ def line_test(X: np.ndarray, S: int, f_rev: float, phases: np.ndarray, known=())
 
     for f_k, amp_k, ph_k, phases_k in known:
         Gk = unit(f_k, phases_k)
-        y = y - np.einsum("rjp,cp->rjc", Gk, np.stack([amp_k * np.cos(ph_k),
-                                                          amp_k * np.sin(ph_k)], -1))
-    G = unit(f_rev, phases)
-    dy, dG = np.diff(y, axis=0), np.diff(G, axis=0)
-    w = 1.0 / np.maximum(dy.var(axis=0), np.finfo(float).tiny)             # (2K, C)
-    live = np.abs(dG).sum(axis=(0, 2)) > 1e-12                             # orders it reaches
-    w = w * live[:, None]
-    A = np.einsum("rjp,rjq,jc->cpq", dG, dG, w)
-    b = np.einsum("rjp,rjc,jc->cp", dG, dy, w)
-    beta = np.einsum("cpq,cq->cp", np.linalg.pinv(A), b)                   # (C, 2)
-    resid = dy - np.einsum("rjp,cp->rjc", dG, beta)
-    # Sandwich covariance with one score per revolution: the orders of one transducer
-    # share the hub's wander (a Z reading's n/rev holds hub n and n +- 1/rev), so the
-    # series of a revolution are not independent observations; the revolutions' scores
-    # are nearly so after differencing, and their own correlation time is allowed for.
-    u = np.einsum("rjp,rjc,jc->rcp", dG, resid, w)                       # (R-1, C, 2)
-    n = u.shape[0]
-    tau = stationarity.autocorrelation_time(u - u.mean(axis=0), pool_axes=0)
-    tau = tau.max(axis=-1)                                                # (C,)
-    B = np.einsum("rcp,rcq->cpq", u, u) * (n / max(n - 2, 1)) * tau[:, None, None]
+        y = y - Gk @ np.stack([amp_k * np.cos(ph_k), amp_k * np.sin(ph_k)])
+    G = np.stack([unit(f, ph) for f, ph in zip(f_all, ph_all)])          # (F, R, 2K, 2)
+    dy, dG = np.diff(y, axis=0), np.diff(G, axis=1)
+    # Weights: 1 / the increments' variance, floored at the rounding of the channel's own
+    # scale, so a noise-free recording (identical revolutions: no increments at all) gets
+    # large but finite weights whose sums cannot overflow.
+    rms = np.sqrt((y * y).mean(axis=(0, 1)))                                # (C,)
+    w = 1.0 / np.maximum(dy.var(axis=0), np.maximum((1e-12 * rms) ** 2, 1e-300))  # (2K, C)
+    live = np.abs(dG).sum(axis=(1, 3)) > 1e-12                             # orders it reaches
+    w = w[None] * live[:, :, None]                                         # (F, 2K, C)
+    # The weighted normal equations as batched products (per series j, then weighted
+    # sums over j): A[c] = sum_j w_jc dG_j' dG_j, b[c] = sum_j w_jc dG_j' dy_jc.
+    dGt = dG.transpose(0, 2, 3, 1)                                         # (F, 2K, 2, R-1)
+    A = np.einsum("fjc,fjpq->fcpq", w, dGt @ dGt.transpose(0, 1, 3, 2))     # (F, C, 2, 2)
+    b = ((dGt @ dy.transpose(1, 0, 2)[None]) * w[:, :, None, :]).sum(axis=1)
+    b = b.transpose(0, 2, 1)                                               # (F, C, 2)
     with np.errstate(over="ignore", divide="ignore", invalid="ignore", under="ignore"):
         Ai = np.linalg.pinv(A)
+        beta = (Ai @ b[..., None])[..., 0]                                  # (F, C, 2)
+        resid = dy[None] - dG @ beta.transpose(0, 2, 1)[:, None]            # (F, R-1, 2K, C)
+        # Sandwich covariance with one score per revolution: the orders of one transducer
+        # share the hub's wander (a Z reading's n/rev holds hub n and n +- 1/rev), so the
+        # series of a revolution are not independent observations; the revolutions'
+        # scores are nearly so after differencing, and their own correlation time is
+        # allowed for.
+        u = (dG.transpose(0, 1, 3, 2) @ (resid * w[:, None])).transpose(0, 1, 3, 2)
+        n = u.shape[1]                                                     # u: (F, R-1, C, 2)
+        tau = stationarity.autocorrelation_time(
+            np.moveaxis(u - u.mean(axis=1, keepdims=True), 1, 0), pool_axes=0)
+        tau = tau.max(axis=-1)                                            # (F, C)
+        ut = u.transpose(0, 2, 3, 1)                                      # (F, C, 2, R-1)
+        B = (ut @ ut.transpose(0, 1, 3, 2)) * (n / max(n - 2, 1)) * tau[..., None, None]
         cov = Ai @ B @ Ai
         # Noise-free input: a floor far below any real line (rounding of the fit itself),
         # so an exact zero is no line and an exact line is very significant.
-        floor = (1e-9 * np.sqrt((y * y).mean(axis=(0, 1)))) ** 2 + np.finfo(float).tiny
-        cov = cov + floor[:, None, None] * np.eye(2)
-        chi = np.einsum("cp,cp->c", beta, np.linalg.solve(cov, beta[..., None])[..., 0])
+        floor = (1e-9 * rms) ** 2 + np.finfo(float).tiny
+        cov = cov + floor[None, :, None, None] * np.eye(2)
+        chi = np.einsum("fcp,fcp->fc", beta, np.linalg.solve(cov, beta[..., None])[..., 0])
     dfd = np.maximum(n / tau - 2.0, 1.0)
     p = np.nan_to_num(fdtrc(2.0, dfd, chi / 2.0), nan=1.0)
-    amp = np.hypot(beta[:, 0], beta[:, 1])
-    phase = np.arctan2(beta[:, 1], beta[:, 0])
+    amp = np.hypot(beta[..., 0], beta[..., 1])
+    phase = np.arctan2(beta[..., 1], beta[..., 0])
+    if single:
+        return amp[0], phase[0], p[0]
     return amp, phase, p
 
 
-def _mains_lines(rec, used, channels, orders, rotor_hz, found):
+def _mains_lines(rec, used, run, channels, orders, rotor_hz, spectral, X, col, lines, grid):
     """Known lines (mains and its harmonics) tested where the blind search may not see them.
 
     Under recirculation the sidebands of a wandering order can be as strong as a tone
@@ -897,6 +1242,19 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
     Lines are taken strongest first, each found one subtracted before the rest are tested
     (aliases); tones of the spectral search are subtracted from the start.
 
+    Parameters
+    ----------
+    run : ndarray
+        Positions of the run's R consecutive revolutions.
+    spectral : list of (channel index, f_rev, amp, phase, snr_db, spectra near f_rev)
+        The spectral search's tones, with that channel's (R, 4, 1) order spectra.
+    X : ndarray, complex, shape (R, len(col), C)
+        Order spectra of every channel at the orders ``col`` maps to its columns.
+    lines : list of float
+        The known lines to test (Hz).
+    grid : ndarray
+        Frequency offsets tried around each (Hz).
+
     Returns
     -------
     tones : list of Interference
@@ -904,47 +1262,45 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
     tests : list of dict
         Each line's test at its nominal frequency (p-value and amplitude per channel).
     """
-    run = _contiguous_run(rec, used, defaults.MAINS_MAX_REVS)
     R, S = run.size, rec.samples_per_rev
     out, tests = [], []
-    if R < 2 * defaults.INTERFERENCE_MIN_REVS:
-        return out, tests
     C = len(channels)
-    step = rotor_hz / R / 2.0                  # half a bin of the run
-    grid = np.arange(-2, 3) * step
-    lines = [f * k for f in defaults.MAINS_HZ for k in range(1, defaults.MAINS_HARMONICS + 1)]
-    lines = [f for f in lines if abs(f / rotor_hz - round(f / rotor_hz)) * R > 1.0
-             and f / rotor_hz < S / 2 - 2]
-    if not lines:
-        return out, tests
-    X = np.fft.rfft(rec.physical(run, channels), axis=1)
     crit = defaults.INTERFERENCE_ALPHA / (len(lines) * grid.size * C)
     ri = rec.rev_index[run].astype(float) - float(rec.rev_index[run[0]])
     known = []
-    for tn in found:
+    for ci, f_tone, amp_tone, _, _, Xn in spectral:
         a = np.zeros(C)
         ph = np.zeros(C)
-        a[channels.index(tn.channel)] = tn.amplitude
+        a[ci] = amp_tone
         # found tones carry their phase in the errors only: refit it here (one channel)
-        amp_, ph_, _ = line_test(X, S, tn.freq_per_rev, 2 * np.pi * tn.freq_per_rev * ri)
-        ph[channels.index(tn.channel)] = ph_[channels.index(tn.channel)]
-        known.append((tn.freq_per_rev, a, ph, 2 * np.pi * tn.freq_per_rev * ri))
+        phases = 2 * np.pi * f_tone * ri
+        ph[ci] = _line_test_near(Xn, _near_orders(f_tone, S), S, f_tone, phases)[1][0]
+        known.append((f_tone, a, ph, phases))
+
+    def test_grid(f_revs):
+        # The grid's frequencies, batched by the orders they fit on (usually all alike).
+        out = np.empty((3, f_revs.size, C))
+        nears = [tuple(_near_orders(f, S)) for f in f_revs]
+        for near in dict.fromkeys(nears):
+            idx = [g for g, nr in enumerate(nears) if nr == near]
+            fs = f_revs[idx]
+            res = _line_test_near(X[:, [col[n] for n in near], :], list(near), S, fs,
+                                  2 * np.pi * fs[:, None] * ri[None, :], known)
+            for q in range(3):
+                out[q, idx] = res[q]
+        return out
+
+    zero_df = int(np.flatnonzero(grid == 0)[0])
+    cols = np.arange(C)
     remaining = list(lines)
     while remaining:
         results = {}
         for f_hz in remaining:
-            best = None
-            for df in grid:
-                f_rev = (f_hz + df) / rotor_hz
-                amp, ph, p = line_test(X, S, f_rev, 2 * np.pi * f_rev * ri, known)
-                if best is None:
-                    best = [np.full(C, f_rev), amp, ph, p]
-                better = p < best[3]
-                for k, v in enumerate((f_rev, amp, ph, p)):
-                    best[k] = np.where(better, v, best[k])
-                if df == 0:
-                    nominal = (amp, p)
-            results[f_hz] = (best, nominal)
+            f_revs = (f_hz + grid) / rotor_hz
+            amp, ph, p = test_grid(f_revs)                 # (grid, C)
+            g = np.argmin(p, axis=0)                       # the first smallest p, per channel
+            best = [f_revs[g], amp[g, cols], ph[g, cols], p[g, cols]]
+            results[f_hz] = (best, (amp[zero_df], p[zero_df]))
         f_hz = min(remaining, key=lambda f: results[f][0][3].min())
         best, (amp0, p0) = results[f_hz]
         # At the nominal frequency (not the grid's best): unbiased, so recordings of a
@@ -967,7 +1323,7 @@ def _mains_lines(rec, used, channels, orders, rotor_hz, found):
             a[ci], ph[ci] = best[1][ci], best[2][ci]
             known.append((f_rev, a, ph, 2 * np.pi * f_rev * ri))
             name = channels[ci]
-            if any(t.channel == name and abs(t.freq_per_rev - f_rev) * R < 2.0 for t in found):
+            if any(channels[t[0]] == name and abs(t[1] - f_rev) * R < 2.0 for t in spectral):
                 continue  # the spectral search has it already (and a sharper fit)
             out.append(_tone_entry(rec, used, run, name, f_rev, float(best[1][ci]),
                                    float(best[2][ci]), orders, rotor_hz, float("nan"),

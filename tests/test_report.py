@@ -249,18 +249,20 @@ def _header(doc):
 
 
 def test_report_header_and_story_of_every_step(tmp_path):
-    from hhcctl.hil.keys import key_fingerprint
+    from hhcctl.hil.keys import key_id
 
     root, _ = make_workfolder(tmp_path / "run", steps=2, idents=3)
     run = json.loads((root / "run.json").read_text())
-    fp = key_fingerprint(b"k" * 32)
-    run.update(software="hhcctl 0.1.0", key_fingerprint=fp, run_id="abcd1234", rig="127.0.0.1:5",
+    fp = key_id(b"k" * 32)
+    run.update(software="hhcctl 0.1.0", run_id="abcd1234", rig="127.0.0.1:5",
                thrust="hold", thrust_compensation=True, revs=64, ident_points=3)
     (root / "run.json").write_text(json.dumps(run))
     ev = [json.loads(x) for x in (root / "journal.jsonl").read_text().splitlines()]
     # what a real run journals beside the fake's recordings: the zeroing, a retried point,
     # the T update and the guard's decisions, a revert
-    extra_first = [{"time_utc": "2026-01-01T00:00:01Z", "event": "controls_zeroed",
+    extra_first = [{"time_utc": "2026-01-01T00:00:00Z", "event": "start", "run_id": "abcd1234",
+                    "key_id": fp},
+                   {"time_utc": "2026-01-01T00:00:01Z", "event": "controls_zeroed",
                     "before": "baseline", "previous": {}, "reason": "the baseline is recorded "
                     "with every dynamic input at zero"},
                    {"time_utc": "2026-01-01T00:00:02Z", "event": "recording_unsteady",
@@ -288,7 +290,7 @@ def test_report_header_and_story_of_every_step(tmp_path):
     doc = (root / "r.html").read_text()
 
     head = _header(doc)
-    assert head["rig key fingerprint"] == fp and re.fullmatch(r"([0-9a-f]{4}-){3}[0-9a-f]{4}", fp)
+    assert head["rig key id (fingerprint)"] == fp and re.fullmatch(r"[0-9a-f]{16}", fp)
     assert head["software"].startswith("hhcctl 0.1.0 ran the loop")
     assert "paper-hover-tracking" in head["rig"] and "127.0.0.1:5" in head["rig"]
     assert head["started / report written"].startswith("2026-01-01T00:00:00Z / ")
@@ -299,8 +301,9 @@ def test_report_header_and_story_of_every_step(tmp_path):
     story = _story_rows(doc)
     words = [w for _, _, w in story]
     whats = [w for _, w, _ in story]
-    assert words[0].startswith("rig inputs set to zero before the baseline")
-    assert "000-baseline.tdx not steady (Z2 1/rev drifts 9 N); recorded again" in words[1]
+    assert words[0] == "loop started"
+    assert words[1].startswith("rig inputs set to zero before the baseline")
+    assert "000-baseline.tdx not steady (Z2 1/rev drifts 9 N); recorded again" in words[2]
     # every step in order: proposal, approval, push, recording, verdict, T update, guard
     for k in (1, 2):
         mine = [w for wh, w in zip(whats, words) if wh == f"step {k}"]

@@ -121,15 +121,22 @@ def _inspect_text(doc) -> str:
 
 
 def _time_source_text(summ) -> str:
+    # the name last, so a long one (TDMS names carry dates and device paths) cannot push
+    # the columns out of line; --tacho and --channels take the # as well as the name
+    w = max(4, *(len(c.kind) for c in summ.channels)) if summ.channels else 4
     lines = [f"{summ.path}: {summ.format} sampled in time, started {summ.start_utc or '-'}; "
              "not yet on the rotor azimuth",
-             f"  {'channel':<24}{'unit':<8}{'rate Hz':>12}{'samples':>12}{'s':>10}"]
+             f"  {'#':>3}  {'kind':<{w}}  {'unit':<8}{'rate Hz':>12}{'samples':>12}{'s':>10}"
+             "          channel"]
     for c in summ.channels:
         rate = f"{c.rate_hz:.6g}" if c.rate_hz else "-"
         dur = f"{c.duration_s:.2f}" if c.duration_s is not None else "-"
-        mark = "  tacho?" if c.tacho_like else ""
-        lines.append(f"  {c.name:<24}{c.unit or '-':<8}{rate:>12}{c.samples:>12}{dur:>10}{mark}")
+        mark = "tacho?" if c.tacho_like else ""
+        samples = "-" if c.samples is None else str(c.samples)
+        lines.append(f"  {c.index:>3}  {c.kind:<{w}}  {c.unit or '-':<8}{rate:>12}{samples:>12}"
+                     f"{dur:>10}  {mark:<8}{c.name}")
     lines.append(f"  looks like a tacho: {', '.join(summ.tacho_candidates) or 'none'}")
+    lines.extend(f"  note: {warning}" for warning in summ.warnings)
     lines.append(f"  to import: {summ.command}")
     return "\n".join(lines)
 
@@ -148,10 +155,13 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
     A file that cannot be read is reported on stderr and the others are still analysed;
     the exit code is then 2. ``-`` reads one recording from standard input.
     """
-    from hhcctl.pipelines.analysis import analyze
+    from hhcctl.pipelines.analysis import analyze, parse_settle
 
     if sum(map(is_stdio, files)) > 1:
         raise InputError("standard input (-) can be read once")
+    # Options are checked once, before any file: a bad --settle is one usage error, not
+    # one per file.
+    settle = parse_settle(settle)
 
     results, errors = [], []
     many = len(files) > 1
@@ -174,7 +184,8 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
         doc = {"recordings": [r.to_json() for r in results]}
         if errors:
             doc["errors"] = [{"file": str(f), "error": str(e)} for f, e in errors]
-        echo_json(doc)
+        # one line per (signal, n): recordings[i].harmonics[signal][n] is level 5
+        echo_json(doc, one_line_from=5)
     else:
         for r in results:
             click.echo(text.format_analysis(r))
@@ -183,11 +194,11 @@ def analyze_cmd(files, harmonics, signals, hub, rev_range, settle, as_json):
 
 
 @click.command("convert")
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("file", type=click.Path())
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="The MCAP archive to write.")
-@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd",
-              show_default=True, help="Chunk compression.")
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default=None,
+              help="Chunk compression [default: zstd; lz4 for a work folder, as run.mcap].")
 @harmonics_option(default="0-8", help="Orders on /balance/harmonics, e.g. 0-8 or 1,4.")
 @click.option("--chunk-size", type=click.IntRange(1024, 1 << 30), default=1 << 20, show_default=True,
               help="Uncompressed bytes per MCAP chunk.")
@@ -196,11 +207,27 @@ def convert_cmd(file, output, compression, harmonics, chunk_size, as_json):
     """Convert FILE (.tdx or .mcap) to an MCAP archive with CRCs on (see docs/mcap.md).
 
     ``-`` as FILE reads standard input; ``-o -`` writes the archive to standard output
-    (the summary line then goes to stderr).
+    (the summary line then goes to stderr). FILE may be a loop's work folder: its run
+    timeline is written, the file ``run.mcap`` the run wrote as it went (docs/live.md).
     """
     import dataclasses
+    import os
 
     from hhcctl import __version__
+
+    if os.path.isdir(file):
+        from hhcctl.live.timeline import convert_workfolder
+
+        res = convert_workfolder(file, output, compression=compression or "lz4",
+                                 producer=f"hhcctl {__version__}")
+        if as_json:
+            echo_json(res.to_json())
+            return
+        click.echo(f"{res.path}: {res.entries} journal entries, {res.messages} messages")
+        for fault in res.faults:
+            click.echo(f"  not shown: {fault}", err=True)
+        return
+    compression = compression or "zstd"
     from hhcctl.formats.mcap import HarmonicsTopic, write_mcap
     from hhcctl.pipelines.harmonics import block_coefficients
 

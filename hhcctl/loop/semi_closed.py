@@ -27,8 +27,10 @@ The library never prints: progress goes to the ``on_event`` callback, approval t
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -37,8 +39,7 @@ import numpy as np
 from hhcctl import __version__
 from hhcctl.atomic_files import write_json_atomic
 from hhcctl.controls import gamma_from_controls
-from hhcctl.errors import HhcctlError, InputError, RefusedError
-from hhcctl.hil.keys import key_fingerprint, load_key
+from hhcctl.errors import FormatError, HhcctlError, InputError, RefusedError
 from hhcctl.pipelines.tmatrix import amplitude_noise_floor
 
 __all__ = ["LoopSettings", "LoopResult", "StepOutcome", "run_loop", "measure"]
@@ -262,6 +263,10 @@ def measure(path, signals, harmonic: int, hub: bool,
             settle="auto") -> tuple[dict, float, float, object]:
     """Amplitudes of the controlled signals, their mean, the mean thrust, the analysis.
 
+    The recording is analysed once (:func:`measured_point`: the controlled signals at
+    orders 0 and ``harmonic``, and Fz where the header has a balance calibration); the
+    figures and the returned result are that one analysis.
+
     Returns
     -------
     amps : dict
@@ -271,17 +276,81 @@ def measure(path, signals, harmonic: int, hub: bool,
         Window mean of Fz (NaN without a balance calibration).
     result : AnalysisResult
     """
+    res = measured_point(path, signals, (0, harmonic), settle=settle, with_thrust=True)
+    return (*_figures(res, signals, harmonic), res)
+
+
+def _figures(res, signals, harmonic: int) -> tuple[dict, float, float]:
+    """Amplitudes, their mean and the mean thrust (NaN without Fz) of a measured point."""
+    amps = {sg: res.amplitude(sg, harmonic) for sg in signals}
+    thrust = res.stats("Fz", 0).c if "Fz" in res.signals and 0 in res.harmonics else float("nan")
+    return amps, float(np.mean(list(amps.values()))), float(thrust)
+
+
+#: Measured points kept, most recently used last (a run reads a few dozen recordings).
+_MEASURED_MAX = 256
+_measured: "OrderedDict[tuple, object]" = OrderedDict()
+
+
+def measured_point(path, signals=(), harmonics=(), *, settle="auto", with_thrust=False):
+    """The one analysis of a recording, made once and read by every consumer of the loop.
+
+    The recording is analysed on the rows asked for the first time it is asked for, and
+    that :class:`~hhcctl.pipelines.analysis.AnalysisResult` (coefficients, steady verdict,
+    settling, interference) is returned to every later caller whose rows it covers: the
+    step's figures and journal entry, identification, the proposal, the T update, the
+    guard and the noise-floor check read the same numbers and the same verdict. Rows it
+    does not cover (a wider T given with ``--tmatrix``) make it analysed again on the
+    union. Keyed by the file's identity (device, inode, size, modification time): a
+    recording is never changed once journaled, and a replaced file is a new key.
+
+    Parameters
+    ----------
+    path : str or Path
+    signals : sequence of str
+    harmonics : sequence of int
+    settle : {"auto", "none"} or int
+        Used when the recording is analysed here (the first caller's setting holds).
+    with_thrust : bool
+        Add Fz (for the mean thrust) where the header has a balance calibration.
+
+    Returns
+    -------
+    AnalysisResult
+    """
     from hhcctl.formats.opening import open_recording
     from hhcctl.pipelines.analysis import analyze
 
+    st = os.stat(path)
+    key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    have = _measured.get(key)
+    want_s, want_h = list(dict.fromkeys(signals)), sorted(set(int(n) for n in harmonics))
+    if have is not None:
+        _measured.move_to_end(key)
+        if set(want_s) <= set(have.signals) and set(want_h) <= set(have.harmonics) and (
+                not with_thrust or have.with_thrust):
+            return have.result
+        want_s = list(dict.fromkeys(list(have.signals) + want_s))
+        want_h = sorted(set(have.harmonics) | set(want_h))
+        settle, with_thrust = have.settle, with_thrust or have.with_thrust
     rec = open_recording(path)
-    sigs = list(signals)
-    with_fz = rec.calibration is not None and "Fz" not in sigs
-    res = analyze(rec, harmonics=sorted({0, harmonic}), signals=sigs + (["Fz"] if with_fz else []),
-                  hub=False, settle=settle)
-    amps = {s: res.amplitude(s, harmonic) for s in sigs}
-    thrust = res.stats("Fz", 0).c if (with_fz or "Fz" in sigs) else float("nan")
-    return amps, float(np.mean(list(amps.values()))), float(thrust), res
+    if with_thrust and rec.calibration is not None and "Fz" not in want_s:
+        want_s.append("Fz")
+    res = analyze(rec, harmonics=want_h or (1,), signals=want_s or None, hub=False,
+                  settle=settle)
+    _measured[key] = _Measured(res, list(res.signals), list(res.harmonics), settle, with_thrust)
+    while len(_measured) > _MEASURED_MAX:
+        _measured.popitem(last=False)
+    return res
+
+
+@dataclass
+class _Measured:
+    result: object
+    signals: list
+    harmonics: list
+    settle: object
+    with_thrust: bool
 
 
 class _Stop(Exception):
@@ -309,7 +378,7 @@ class _Stop(Exception):
 class _Run:
     """State of one run, rebuilt from the journal on resume."""
 
-    def __init__(self, s: LoopSettings, run_id: str, on_event, confirm):
+    def __init__(self, s: LoopSettings, run_id: str, on_event, confirm, on_journal=None):
         from hhcctl.hil.client import RigClient
         from hhcctl.hil.keys import load_key
         from hhcctl.journal import Journal
@@ -320,7 +389,7 @@ class _Run:
         self.on_event = on_event or (lambda kind, text, **kw: None)
         self.on_progress = None
         self.confirm = confirm
-        self.journal = Journal(self.wd / JOURNAL)
+        self.journal = Journal(self.wd / JOURNAL, listener=on_journal)
         self.push_journal = self.wd / PUSH_JOURNAL
         self.key = load_key(s.key)
         self.client = RigClient(s.rig, self.key, timeout_s=s.rig_timeout_s)
@@ -329,6 +398,7 @@ class _Run:
         self.watchdog_trips = None  # the rig's trip count when it was armed
         self.done: dict = {}   # (phase, index) -> journal entry of the recording
         self.events: list = []
+        self._rows = None      # what every recording is analysed on (see point())
 
     # -- journal ----------------------------------------------------------------------
     def log(self, event: str, **fields) -> dict:
@@ -337,7 +407,48 @@ class _Run:
         return entry
 
     def load(self) -> None:
-        contents = self.journal.read()
+        """Read the journal back and check it is this run's, whole and in order.
+
+        Raises
+        ------
+        RefusedError
+            An empty or unchained journal, a broken hash chain (naming the first line that
+            does not follow), a start event that is not this run's or a run.json changed
+            since the start.
+        InputError
+            The key is not the one the run was started with (nothing is sent then).
+        """
+        from hhcctl.atomic_files import file_sha256
+        from hhcctl.hil.keys import key_id
+
+        where = str(self.wd / JOURNAL)
+        try:
+            contents = self.journal.read()
+        except FormatError as exc:       # edited, deleted, duplicated or moved lines
+            why = str(exc)[len(exc.path) + 2:] if exc.path else str(exc)
+            raise RefusedError(f"{why}; refusing to resume", where) from None
+        if not contents.entries:
+            raise RefusedError("the journal is empty (or missing): nothing says what the rig was "
+                               "sent or what was recorded; refusing to resume (start the run "
+                               "again in another --workdir)", where)
+        if not contents.chained:
+            raise RefusedError("journal line 1 carries no hash chain (written by an older hhcctl, "
+                               "or edited); refusing to resume", where)
+        first = contents.entries[0]
+        if first.get("event") != "start":
+            raise RefusedError(f"journal line 1 is a {first.get('event')!r} event, not the run's "
+                               "start (lines were removed); refusing to resume", where)
+        if first.get("run_id") != self.run_id:
+            raise RefusedError(f"run.json names run {self.run_id}, the journal's start names run "
+                               f"{first.get('run_id')} (run.json was edited or replaced); refusing "
+                               "to resume", str(self.wd / RUN_FILE))
+        if file_sha256(self.wd / RUN_FILE) != first.get("run_sha256"):
+            raise RefusedError("run.json does not match the sha256 journaled at the run's start "
+                               "(its settings were edited); refusing to resume",
+                               str(self.wd / RUN_FILE))
+        if first.get("key_id") and first["key_id"] != key_id(self.key):
+            raise InputError(f"this key (id {key_id(self.key)}) is not the one the run was started "
+                             f"with (id {first['key_id']}); nothing was sent to the rig", self.s.key)
         if contents.torn_tail is not None:
             self.on_event("note", "the journal's last line was torn by a crash; that action "
                                   "is done again")
@@ -433,8 +544,104 @@ class _Run:
             time.sleep(0.01)
             st = self.client.status().raw
 
+    # -- the one measured point of each recording ------------------------------------
+    def point(self, path):
+        """The recording's one analysis (:func:`measured_point`) on every row the run reads:
+        the controlled signals at orders 0 and n, the rows of a ``--tmatrix`` T, and Fz
+        for the thrust where the header has a balance calibration."""
+        if self._rows is None:
+            sigs, harm = list(self.s.signals), {0, int(self.s.harmonic)}
+            if self.s.tmatrix:
+                from hhcctl.pipelines.tmatrix import TMatrix
+
+                tm = TMatrix.read(self.s.tmatrix)
+                sigs += [g for g in tm.signals if g not in sigs]
+                harm |= set(tm.harmonics)
+            self._rows = (sigs, sorted(harm))
+        return measured_point(path, self._rows[0], self._rows[1], settle=self.s.settle,
+                              with_thrust=True)
+
+    # -- the rig state a point is recorded at ------------------------------------------
+    def _expected(self, phase: str, index: int, status):
+        """The controls point ``(phase, index)`` is recorded at, from the journal.
+
+        Returns
+        -------
+        gamma : list of float
+        thrust_compensation : bool or None
+        reapply : callable(command_id)
+            Sends them again under a new command id, through the path they first went
+            (a step's or a revert's proposal: its keyed tag, the run's and the rig's limits,
+            the journaled approval of exactly that proposal).
+        """
+        s = self.s
+        if phase in ("step", "revert"):
+            ppath = self.wd / "proposals" / f"{phase}-{index:02d}.json"
+            what = f"{phase} {index}"
+            prop = _load_for_push(self, what, ppath)
+            approval = self.find("approval", **{phase: index})
+            if approval is None or not approval.get("approved") \
+                    or approval.get("proposal_sha256") != prop.sha256:
+                raise _Stop("refused", f"{what}: the rig does not hold the proposal's controls and "
+                                       "the proposal is not the one approved; not re-applied")
+
+            def reapply(cid):
+                from hhcctl.hil.operations import push
+
+                push(self.client, prop, operator=s.operator, journal=self.push_journal,
+                     confirm=None, command_id=cid)
+            return [float(v) for v in prop.gamma_deg], prop.thrust_compensation, reapply
+        if phase == "ident":
+            gamma = [float(v) for v in self.find("schedule")["points_deg"][index - 1]]
+        else:  # the baseline: every dynamic input at zero
+            gamma = [0.0] * len(_gamma_from(status.controls, s.mode))
+        return gamma, s.thrust_compensation, lambda cid: self.client.set_controls(
+            s.mode, gamma, thrust_compensation=s.thrust_compensation, command_id=cid)
+
+    def establish(self, phase: str, index: int, name: str) -> list:
+        """Make sure the rig holds the point's controls before it is recorded.
+
+        After a crash the rig may have been zeroed by its watchdog (or by anyone), and a
+        command re-sent under its old id is only acknowledged as a duplicate: the rig's
+        state report is the truth. Where its target differs from the point's controls they
+        are sent again under a new command id (journaled first, so that every re-send has
+        an id of its own); :meth:`wait_settled` then waits for them.
+
+        Returns
+        -------
+        list of float
+            The point's controls, deg.
+        """
+        from hhcctl.hil.client import RigTimeout
+
+        status = self.client.status()
+        self.check_supervision(status.raw)
+        gamma, comp, reapply = self._expected(phase, index, status)
+        if _holds(status.target or status.controls, self.s.mode, gamma, comp):
+            return gamma
+        found = _rig_gamma(status.target or status.controls, self.s.mode)
+        n = 1 + sum(1 for e in self.events if e.get("event") == "reapply"
+                    and e.get("phase") == phase and e.get("index") == index)
+        cid = f"{self.run_id}-{name}-re{n}"
+        self.log("reapply", phase=phase, index=index, command_id=cid, expected_deg=gamma,
+                 found_deg=found)
+        self.on_event("note", f"{name}: the rig holds {_deg_text(found)}, not the point's "
+                              f"{_deg_text(gamma)}; sending them again ({cid})")
+        reapply(cid)
+        status = self.client.status()
+        if not _holds(status.target, self.s.mode, gamma, comp):
+            raise RigTimeout(f"{name}: the rig did not take the point's controls again "
+                             f"(it targets {_deg_text(_rig_gamma(status.target, self.s.mode))})")
+        return gamma
+
     def record_point(self, phase: str, index: int, name: str) -> dict:
-        """Settle, record until steady (max_records tries), analyse; journal it."""
+        """Establish the point's controls on the rig, settle, record until steady
+        (max_records tries), analyse; journal it.
+
+        A recording whose header controls are not the point's is never booked as the
+        point: it is journaled as ``recording_not_booked`` and the point recorded again;
+        ``max_records`` such recordings are a rig fault.
+        """
         from hhcctl.hil.operations import record
 
         if (phase, index) in self.done:
@@ -442,9 +649,15 @@ class _Run:
         s = self.s
         (self.wd / "recordings").mkdir(exist_ok=True)
         (self.wd / "analysis").mkdir(exist_ok=True)
+        booked = None
+        # a recording journaled as not booked keeps its file: later tries take other names
+        taken = {e.get("path") for e in self.events if e.get("event") == "recording_not_booked"}
+        tags = (name if i == 1 else f"{name}-retry{i}" for i in range(1, 10 ** 6))
+        tags = (t for t in tags if f"recordings/{t}.tdx" not in taken)
         for attempt in range(1, s.max_records + 1):
+            gamma = self.establish(phase, index, name)
             self.wait_settled()
-            tag = name if attempt == 1 else f"{name}-retry{attempt}"
+            tag = next(tags)
             out = self.wd / "recordings" / f"{tag}.tdx"
             try:
                 rr = record(self.client, s.revs, tag, out, on_progress=self.on_progress)
@@ -452,13 +665,22 @@ class _Run:
                 self.check_supervision(self.client.status().raw)  # aborted by a trip: a fault
                 raise
             self.check_supervision(self.client.status().raw)  # a trip just after it: a fault
-            amps, mean_amp, thrust, res = measure(rr.path, s.signals, s.harmonic, s.hub, s.settle)
-            doc = res.to_json()
+            res = self.point(rr.path)
+            amps, mean_amp, thrust = _figures(res, s.signals, s.harmonic)
+            got = _rig_gamma(res.controls, s.mode)
+            if not _holds(res.controls, s.mode, gamma, None):
+                self.log("recording_not_booked", phase=phase, index=index,
+                         path=f"recordings/{out.name}", sha256=rr.sha256, controls=res.controls,
+                         expected_deg=gamma)
+                self.on_event("note", f"{tag}: recorded at {_deg_text(got)}, not the point's "
+                                      f"{_deg_text(gamma)}; not booked, recording again")
+                continue
             apath = self.wd / "analysis" / f"{tag}.json"
-            write_json_atomic(apath, doc)
-            # The verdict the controller will apply to this recording: exactly the controlled
-            # signals at the controlled order (the family judged decides the verdict).
-            verdict = _verdict(rr.path, s)
+            write_json_atomic(apath, res.to_json())
+            # The one verdict: the measured point's, which the proposal, identification and
+            # the guard read too (the recording is not analysed again for them).
+            verdict = res
+            booked = (out, apath, rr, res, verdict, amps, mean_amp, thrust)
             if verdict.steady and rr.settled:
                 break
             why = '; '.join(verdict.unsteady()) or 'rig did not settle'
@@ -466,6 +688,10 @@ class _Run:
                      path=f"recordings/{out.name}", reason=why,
                      retry=attempt < s.max_records)
             self.on_event("unsteady", f"{tag}: not steady ({why}), recording again")
+        if booked is None:
+            raise _Stop("fault", f"{name}: {s.max_records} recordings made at controls other than "
+                                 f"the point's {_deg_text(gamma)}; none booked", fault=True)
+        out, apath, rr, res, verdict, amps, mean_amp, thrust = booked
         entry = self.log("recording", phase=phase, index=index, path=f"recordings/{out.name}",
                          analysis=f"analysis/{apath.name}", sha256=rr.sha256,
                          controls=res.controls, steady=bool(verdict.steady and rr.settled),
@@ -481,15 +707,30 @@ class _Run:
         except HhcctlError:
             return {}
 
-    def stop_rig(self) -> dict:
+    def stop_rig(self) -> dict | None:
+        """STOP; what the rig applies after it, None when no acknowledgement came."""
         try:
             return self.client.stop().controls
         except HhcctlError:
-            return {}
+            return None
 
     def finish(self, stop: _Stop) -> LoopResult:
-        """The one stop path: leave the rig in a known state, journal it, report it."""
-        controls = self.stop_rig() if stop.fault else self.rig_controls()
+        """The one stop path: leave the rig in a known state, journal it, report it.
+
+        On a fault the message says "dynamic inputs stopped" only when the rig acknowledged
+        the STOP: an unanswered one (the rig is gone, or never accepted a frame signed with
+        this key) is said to be so, and the rig's watchdog, if it was armed, zeroes it.
+        """
+        if stop.fault:
+            controls = self.stop_rig()
+            if controls is None:
+                controls = {}
+                stop.message += ("; the rig did not acknowledge the stop (its watchdog zeroes "
+                                 "it if it was armed)")
+            else:
+                stop.message += "; dynamic inputs stopped"
+        else:
+            controls = self.rig_controls()
         # disarmed first: the stop event stays the run's last line
         self.unsupervise(clean=True)
         self.log("stop", reason=stop.reason, message=stop.message, rig_controls=controls,
@@ -504,8 +745,38 @@ def _gamma_from(controls: dict, mode: str) -> list:
     return [float(v) for v in gamma_from_controls(controls, mode)]
 
 
+#: Controls that differ by less than this are the same, deg (the rig and the header carry
+#: the commanded floats exactly; this only absorbs a text round trip).
+_SAME_DEG = 1e-6
+
+
+def _rig_gamma(controls: dict, mode: str) -> list | None:
+    """Controls (header form) as gamma, None where they hold none for the mode."""
+    try:
+        return _gamma_from(controls or {}, mode)
+    except HhcctlError:
+        return None
+
+
+def _holds(controls: dict, mode: str, gamma, thrust_compensation) -> bool:
+    """The controls (header form) are ``gamma`` (and the thrust compensation, when given
+    and reported)."""
+    got = _rig_gamma(controls, mode)
+    if got is None or len(got) != len(gamma):
+        return False
+    if any(abs(a - b) > _SAME_DEG for a, b in zip(got, gamma)):
+        return False
+    comp = (controls or {}).get("thrust_compensation")
+    return not (isinstance(thrust_compensation, bool) and isinstance(comp, bool)
+                and comp != thrust_compensation)
+
+
+def _deg_text(gamma) -> str:
+    return "no controls" if gamma is None else "[" + ", ".join(f"{v:+.4f}" for v in gamma) + "] deg"
+
+
 def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, confirm=None,
-             on_progress=None) -> LoopResult:
+             on_progress=None, on_journal=None) -> LoopResult:
     """Run the semi-closed loop (see the module docstring).
 
     Parameters
@@ -524,6 +795,8 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     on_progress : callable(done, total), optional
         While the rig records a point: revolutions recorded so far and the revolutions
         asked for (a progress line during the loop's waits; the library never prints).
+    on_journal : callable(entry), optional
+        Told of each journal entry once it is on disk (the live view, docs/live.md).
 
     Returns
     -------
@@ -552,7 +825,7 @@ def run_loop(settings: LoopSettings, *, resume: bool = False, on_event=None, con
     lock = RunLock(wd).acquire()
     try:
         s, run_id = _settings_of_run(settings, wd, resume)
-        run = _Run(s, run_id, on_event, confirm)
+        run = _Run(s, run_id, on_event, confirm, on_journal)
         run.lock = lock
         run.on_progress = on_progress
         try:
@@ -568,9 +841,17 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
     schedule's seed drawn here when none was given, so a resume replays the same one)."""
     run_file = wd / RUN_FILE
     if resume:
-        saved = json.loads(run_file.read_text())
-        s = LoopSettings(**{k: v for k, v in saved["settings"].items()
-                            if k in LoopSettings.__dataclass_fields__})
+        from hhcctl.input_files import load_json
+
+        saved, _ = load_json(run_file, what="run file")
+        if not (isinstance(saved, dict) and isinstance(saved.get("settings"), dict)
+                and isinstance(saved.get("run_id"), str)):
+            raise InputError("not a loop run file (no run_id and settings)", str(run_file))
+        try:
+            s = LoopSettings(**{k: v for k, v in saved["settings"].items()
+                                if k in LoopSettings.__dataclass_fields__})
+        except TypeError as exc:
+            raise InputError(f"run file settings: {exc}", str(run_file)) from None
         s.rig, s.key = settings.rig or s.rig, settings.key or s.key
         s.workdir = str(wd)  # the folder resumed, wherever it was first made (moved, copied)
         if settings.seed is not None and settings.seed != s.seed:
@@ -590,18 +871,9 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
         "auto_approve": s.auto_approve, "ident_points": s.ident_points,
         "thrust_compensation": s.thrust_compensation,
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "software": f"hhcctl {__version__}", "key_fingerprint": _fingerprint(s.key)}}
+        "software": f"hhcctl {__version__}"}}
     write_json_atomic(run_file, doc)
     return s, run_id
-
-
-def _fingerprint(key_path) -> str | None:
-    """The run's key fingerprint for run.json (None when the key cannot be read here: the
-    run then fails on its first request with the key's own error)."""
-    try:
-        return key_fingerprint(load_key(key_path)) if key_path else None
-    except InputError:
-        return None
 
 
 def _drive(run: _Run, resume: bool) -> LoopResult:
@@ -623,7 +895,7 @@ def _drive(run: _Run, resume: bool) -> LoopResult:
         except _Stop as stop:
             return run.finish(stop)
         except (RigRefused, RigTimeout, OSError) as exc:
-            return run.finish(_Stop("fault", f"rig fault: {exc}; dynamic inputs stopped", fault=True))
+            return run.finish(_Stop("fault", f"rig fault: {exc}", fault=True))
         except RefusedError as exc:
             # e.g. identification refused (insufficient excitation), a rig that never settles:
             # journaled, the rig left as it is, and the caller told
@@ -640,8 +912,16 @@ def _open(run: _Run, resume: bool) -> None:
         if stop is not None:
             raise InputError(f"this run already ended ({stop.get('reason')}: "
                              f"{stop.get('message', '')})", str(run.wd))
+        if not run.s.auto_approve and run.confirm is None:
+            raise InputError("this run asks an operator to confirm each push (it was not "
+                             "started with auto_approve): give confirm", str(run.wd))
     else:
-        run.log("start", run_id=run.run_id, settings=asdict(run.s))
+        from hhcctl.atomic_files import file_sha256
+        from hhcctl.hil.keys import key_id
+
+        # the chain's first line: what run.json and the key must still be on resume
+        run.log("start", run_id=run.run_id, settings=asdict(run.s),
+                run_sha256=file_sha256(run.wd / RUN_FILE), key_id=key_id(run.key))
     stale = run.lock.stale if run.lock is not None else None
     if stale is not None:
         run.log("lock_taken_over", pid=stale.pid, since_utc=stale.since_utc)
@@ -687,12 +967,33 @@ def _verify_journaled_files(run: _Run) -> None:
         if file_sha256(path) != e.get("sha256"):
             raise RefusedError("recording does not match the sha256 journaled when it was made "
                                "(replaced or changed); refusing to resume", str(path))
-    ident = next((e for e in reversed(run.events)
-                  if e.get("event") in ("identified", "t_updated") and e.get("sha256")), None)
+    versions = [e for e in run.events
+                if e.get("event") in ("identified", "t_updated") and e.get("sha256")]
     tpath = run.wd / "T.json"
-    if ident is not None and tpath.is_file() and file_sha256(tpath) != ident["sha256"]:
-        raise RefusedError("T file does not match the sha256 journaled when it was identified; "
-                           "refusing to resume", str(tpath))
+    if versions:
+        # T.json is the newest version: missing or other bytes is never re-identified over
+        if not tpath.is_file():
+            raise RefusedError("T file journaled when it was identified is missing; refusing to "
+                               "resume (it is never identified again over the run's record)",
+                               str(tpath))
+        if file_sha256(tpath) != versions[-1]["sha256"]:
+            raise RefusedError("T file does not match the sha256 journaled when it was "
+                               "identified; refusing to resume", str(tpath))
+    for e in versions:       # every version a proposal may name: the same bytes as T.json then
+        vpath = run.wd / e["version_file"] if e.get("version_file") else None
+        if vpath is None:
+            continue
+        if not vpath.is_file():
+            raise RefusedError("journaled T version is missing; refusing to resume", str(vpath))
+        if file_sha256(vpath) != e["sha256"]:
+            raise RefusedError("T version does not match the sha256 journaled when it was "
+                               "written; refusing to resume", str(vpath))
+    for e in run.events:     # a journaled proposal is never solved again in silence
+        if e.get("event") in ("proposal", "revert_proposal") and e.get("path"):
+            ppath = run.wd / e["path"]
+            if not ppath.is_file():
+                raise RefusedError(f"journaled proposal ({e['event'].replace('_', ' ')} of step "
+                                   f"{e.get('step')}) is missing; refusing to resume", str(ppath))
 
 
 def _journal_zeroed(run: _Run, before_what: str, before: dict, why: str) -> None:
@@ -717,7 +1018,7 @@ def _baseline(run: _Run) -> None:
 def _identification(run: _Run) -> None:
     """Random points within the limits, one recording each, then T."""
     from hhcctl.pipelines.defaults import load_defaults
-    from hhcctl.pipelines.identification import identify
+    from hhcctl.pipelines.identification import identification_point, identify, row_labels
 
     s, wd = run.s, run.wd
     if s.tmatrix:
@@ -736,9 +1037,12 @@ def _identification(run: _Run) -> None:
     if run.find("identified") is None or not tpath.exists():
         files = [wd / run.done[("baseline", 0)]["path"]] + [
             wd / run.done[("ident", k)]["path"] for k in range(1, s.ident_points + 1)]
+        rows = row_labels(s.signals, [s.harmonic])
+        # the recordings' measured points, not a second analysis of each
+        points = [identification_point(run.point(f), f, s.mode, rows) for f in files]
         tm = identify([str(f) for f in files], s.mode, signals=s.signals,
                       harmonics=[s.harmonic], hub=s.hub, method=s.method, settle=s.settle,
-                      defaults=load_defaults(s.config))
+                      defaults=load_defaults(s.config), points=points)
         _, digest = _write_t(run, tm, 0)
         q = tm.quality if hasattr(tm, "quality") else {}
         run.log("identified", tmatrix="T.json", version_file=_t_name(0), sha256=digest,
@@ -767,6 +1071,14 @@ def _steps(run: _Run) -> None:
         run.set_controls([0.0] * len(_gamma_from(baseline["controls"], s.mode)), "zero")
         _journal_zeroed(run, "step 1", before, "as in the paper, every dynamic input back to "
                         "zero before the controller starts")
+        run.wait_settled()      # the operator is shown a rig at zero, as the proposal assumes
+    if s.steps and (s.update_tmatrix or s.guard):
+        from hhcctl.pipelines.identification import noise_variance
+        from hhcctl.pipelines.tmatrix import TMatrix
+
+        # too few identification points for the update and the guard: a refusal before
+        # any step is pushed (a resumed run is refused again, never skips it)
+        noise_variance(TMatrix.read(_current_t(run)))
     guard = _GuardRun(run, baseline) if s.guard else None
     for k in range(k0, s.steps + 1):
         before = current
@@ -816,7 +1128,8 @@ def _step_proposal(run: _Run, k: int, current: Path, step_gain: float = 1.0) -> 
                        thrust=s.thrust if s.mode == "tracking" else "free",
                        thrust_compensation=s.thrust_compensation, constraint=s.constraint,
                        solver=s.solver, allow_unsteady=not cur_entry.get("steady", True),
-                       settle=s.settle, defaults=load_defaults(s.config), step_gain=step_gain)
+                       settle=s.settle, defaults=load_defaults(s.config), step_gain=step_gain,
+                       measured=run.point(current))
     except RefusedError as exc:
         raise _Stop("refused", f"step {k}: no proposal: {exc}") from None
     prop.write(ppath, key=run.key)
@@ -962,11 +1275,8 @@ def _start_from_tmatrix(run: _Run) -> None:
 
 
 def _loads(tm, recording: Path) -> np.ndarray:
-    """T's rows measured in a recording."""
-    from hhcctl.pipelines.analysis import analyze
-
-    return analyze(recording, harmonics=tuple(tm.harmonics),
-                   signals=list(tm.signals)).vector(tm.rows)
+    """T's rows measured in a recording (its one measured point)."""
+    return measured_point(recording, tm.signals, tm.harmonics).vector(tm.rows)
 
 
 def _entry_of(run: _Run, recording: Path) -> dict:
@@ -981,17 +1291,22 @@ def _entry_of(run: _Run, recording: Path) -> dict:
 def _update_t(run: _Run, k: int, phase: str, before: Path, after: Path) -> None:
     """The update after a step or a revert (phase/gain correction, then RLS on the
     increment), written as the next T version and journaled."""
-    from hhcctl.pipelines.identification import update_on_step
+    from hhcctl.pipelines.defaults import load_defaults
+    from hhcctl.pipelines.identification import point_record, update_from_point
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = TMatrix.read(_current_t(run))
     eb, ea = _entry_of(run, before), _entry_of(run, after)
     gb, ga = (np.array(_gamma_from(e["controls"], run.s.mode)) for e in (eb, ea))
-    up = update_on_step(tm, gb, _loads(tm, before), ga, _loads(tm, after),
-                        forgetting=run.s.forgetting,
-                        input_record={"path": ea["path"], "sha256": ea.get("sha256"),
-                                      "steady": bool(ea.get("steady", True)), "phase": phase,
-                                      "step": k})
+    # the one T update (identify --prior's): the step's increment from the recording it
+    # was solved from, with the run's defaults
+    up = update_from_point(tm, ga, _loads(tm, after),
+                           base=point_record(eb["path"], eb.get("sha256"), None, gb,
+                                             _loads(tm, before)),
+                           forgetting=run.s.forgetting, defaults=load_defaults(run.s.config),
+                           record={"path": ea["path"], "sha256": ea.get("sha256"),
+                                   "steady": bool(ea.get("steady", True)), "phase": phase,
+                                   "step": k})
     version = sum(1 for e in run.events if e.get("event") == "t_updated") + 1
     _, digest = _write_t(run, up.tmatrix, version)
     run.log("t_updated", step=k, phase=phase, version_file=_t_name(version), sha256=digest,
@@ -1034,21 +1349,27 @@ class _GuardRun:
 
     def judge(self, k: int, before: Path, after: Path):
         """Judge step k against the T updated with it (has it learnt what the step did?)."""
-        from hhcctl.loop.guard import Decision, judge
+        from hhcctl.loop.guard import Decision, StepPolicy, judge
         from hhcctl.pipelines.tmatrix import TMatrix
 
         old = self.run.find("guard", step=k)
         if old is not None:                   # resumed after the decision was journaled
             return Decision(**old["decision"])
         tm = TMatrix.read(_current_t(self.run))
-        Fb, Fa = _loads(tm, before), _loads(tm, after)
-        gb, ga = (np.array(_gamma_from(_entry_of(self.run, p)["controls"], self.run.s.mode))
-                  for p in (before, after))
-        F_pred = Fb + tm.observability().truncate(tm.active) @ (ga - gb)
         best = self.state.best_norm
-        d = judge(self.state, self.settings, gamma_after=ga, norm_before=self.norm(before),
-                  norm_after=self.norm(after), F_before=Fb, F_pred=F_pred, F_after=Fa,
-                  allowance=self.allowance)
+        pol = StepPolicy.from_tmatrix(tm, self.settings) if self.run.s.update_tmatrix else None
+        if pol is not None and pol.last is not None and pol.steps:
+            # the step policy's state, rebuilt from T's update history: what `solve` on
+            # this T decides too
+            d, self.state = pol.last, pol.state
+        else:
+            Fb, Fa = _loads(tm, before), _loads(tm, after)
+            gb, ga = (np.array(_gamma_from(_entry_of(self.run, p)["controls"], self.run.s.mode))
+                      for p in (before, after))
+            F_pred = Fb + tm.observability().truncate(tm.active) @ (ga - gb)
+            d = judge(self.state, self.settings, gamma_after=ga, norm_before=self.norm(before),
+                      norm_after=self.norm(after), F_before=Fb, F_pred=F_pred, F_after=Fa,
+                      allowance=self.allowance)
         if self.state.best_norm < best:
             self.best_path = str(Path(after).relative_to(self.run.wd))
         self.run.log("guard", step=k, decision=_plain(asdict(d)), state=self.state.to_json(),
@@ -1071,7 +1392,8 @@ def _revert(run: _Run, k: int, decision, current: Path, guard: _GuardRun) -> Pat
         loads = dict(zip(tm.rows, map(float, _loads(tm, wd / guard.best_path))))
         prop = revert_proposal(tcur, current, decision.revert_to, s.limit, reason=decision.reason,
                                loads_at_target=loads, constraint=s.constraint,
-                               thrust_compensation=s.thrust_compensation)
+                               thrust_compensation=s.thrust_compensation,
+                               measured=run.point(current))
         prop.write(rpath, key=run.key)
         run.log("revert_proposal", step=k, path=f"proposals/{rpath.name}",
                 gamma_deg=list(prop.gamma_deg), reason=decision.reason)
@@ -1110,7 +1432,6 @@ def _floor_z(tpath: Path, recording: Path) -> float:
     (recording-to-recording scatter about the fitted model, recirculation included) and
     the measured standard error of the coefficients.
     """
-    from hhcctl.pipelines.analysis import analyze
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = TMatrix.read(tpath)
@@ -1123,8 +1444,7 @@ def _floor_z(tpath: Path, recording: Path) -> float:
     sigma = np.maximum(sigma, [float(floor.get(r, 0.0)) for r in rows])
     if not np.all(sigma > 0):
         return float("inf")
-    F = analyze(recording, harmonics=tuple(tm.harmonics), signals=list(tm.signals),
-                interference=False).vector(rows)
+    F = measured_point(recording, tm.signals, tm.harmonics).vector(rows)
     return float(np.sqrt(np.mean((F / sigma) ** 2)))
 
 
@@ -1165,14 +1485,6 @@ def _result(run: _Run, reason: str, message: str, controls: dict) -> LoopResult:
         baseline_thrust_N=_nan(base.get("thrust_N")), identification=idents,
         tmatrix=str(run.wd / "T.json") if (run.wd / "T.json").exists() else "",
         steps=steps, stop_reason=reason, message=message, final_controls=controls)
-
-
-def _verdict(path, s: LoopSettings):
-    """The steady verdict of a recording as ``propose`` judges it: the controlled signals
-    at the controlled order."""
-    from hhcctl.pipelines.analysis import analyze
-
-    return analyze(path, harmonics=(s.harmonic,), signals=list(s.signals), settle=s.settle)
 
 
 def _nan(v) -> float:

@@ -772,7 +772,9 @@ def _header_html(wf: WorkFolder, generated_utc: str) -> str:
     rig = _run_value(run, "rig")
     where = (f"emulated META rig, scenario {scen}" + (f", at {rig}" if rig else "")) if scen \
         else (f"rig at {rig}" if rig else "-")
-    fp = _run_value(run, "key_fingerprint")
+    # the key the run was started with: its public id, journaled by the start event
+    start = next((e for e in wf.events if e.get("event") == "start"), {})
+    fp = start.get("key_id")
     thrust = _run_value(run, "thrust")
     comp = _run_value(run, "thrust_compensation")
     approve = _run_value(run, "auto_approve")
@@ -781,7 +783,7 @@ def _header_html(wf: WorkFolder, generated_utc: str) -> str:
         ("software", f"{_run_value(run, 'software') or 'not recorded (before 0.1.0)'} ran the "
                      f"loop; hhcctl {__version__} wrote this report"),
         ("rig", where),
-        ("rig key fingerprint", fp or "not recorded"),
+        ("rig key id (fingerprint)", fp or "not recorded"),
         ("started / report written", f"{_run_value(run, 'started_utc') or '-'} / {generated_utc}"),
         ("mode and controlled loads", f"{wf.mode}: {', '.join(wf.signals) or '-'} at "
                                       f"{wf.harmonic}/rev"),
