@@ -454,8 +454,9 @@ class defaults:  # noqa: N801 - a namespace of this module's defaults
     MAINS_MAX_REVS = 256
     #: Family-wise rate of the known-line test per recording.
     INTERFERENCE_ALPHA = 0.01
-    #: Bytes of float64 samples of the interference run read per block of channels.
-    INTERFERENCE_BLOCK_BYTES = 32 * 1024 * 1024
+    #: Bytes of the interference run (int16 counts, the spectral part in float64) held
+    #: per block of channels.
+    INTERFERENCE_BLOCK_BYTES = 64 * 1024 * 1024
 
 
 def overall_steady(steady_ok, harmonics, revolutions_used: int, *, settled: bool = True,
@@ -929,7 +930,9 @@ def _interference(rec: Recording, used, channels, orders, rotor_hz):
     idx = rec.channel_indices(channels)
     scale, offset = rec.scale[idx], rec.offset[idx]
     C = len(channels)
-    per_block = max(1, defaults.INTERFERENCE_BLOCK_BYTES // (8 * max(run.size, 1) * S))
+    # Per channel: the run's int16 counts, and the spectral part as float64 and spectrum.
+    per_channel = 2 * run.size * S + 16 * r_spec * S
+    per_block = max(1, defaults.INTERFERENCE_BLOCK_BYTES // per_channel)
     X = np.zeros((r_line, len(line_orders), C), complex) if do_lines else None
     spectral = []  # (channel index, f_rev, amp, phase, snr_db, spectrum near f)
     for a in range(0, C, per_block):
@@ -970,9 +973,13 @@ def _order_spectra(counts: np.ndarray, near, scale, offset) -> np.ndarray:
     -------
     ndarray, complex, shape (R, len(near), C)
     """
-    S = counts.shape[1]
+    R, S = counts.shape[:2]
     K = len(near)
-    cs = np.matmul(dft_matrix(S, near), counts.astype(np.float64))     # (R, 2K, C)
+    W = dft_matrix(S, near)
+    cs = np.empty((R, 2 * K, counts.shape[2]))
+    step = max(1, defaults.ANALYSIS_CHUNK_BYTES // max(1, 8 * S * counts.shape[2]))
+    for a in range(0, R, step):   # a cache-sized float64 chunk at a time
+        cs[a:a + step] = np.matmul(W, counts[a:a + step].astype(np.float64))
     gain = np.where(np.asarray(near) == 0, 1.0 / S, 2.0 / S)[None, :, None]
     Xc = cs[:, :K] * (scale / gain)
     Xc[:, np.asarray(near) == 0] += offset * S
