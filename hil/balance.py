@@ -10,10 +10,14 @@ is ``(1 + g_i)`` times the transducer's force (per-transducer gain mismatch). Th
 calibration matrix written into every header is the exact inverse of that chain, as a
 load calibration of the real balance would find it: ``loads = C @ readings``.
 
-The stand carrying the balance may have a structural mode (frequency ``mode_hz``, a
-scenario parameter): the loads the balance feels at n/rev are the hub loads times that
-mode's base-excitation amplification, and a static calibration passes them on as they
-are (:meth:`Balance.dynamic`).
+The stand carrying the balance may have structural modes (scenario parameters): a
+vertical mode (``vertical_mode_hz``, ``vertical_damping``), excited by Fz, and a rocking
+mode (``rocking_mode_hz``, ``rocking_damping``), excited by the in-plane forces at the hub
+height and the hub moments (Fx, Fy, Mx, My); the torque Mz and any mode left unset take
+the common ``mode_hz`` / ``mode_damping``. The loads the balance feels at n/rev are the hub
+loads times their mode's base-excitation amplification, and a static calibration passes
+them on as they are (:meth:`Balance.dynamic`). The axisymmetric stand's two rocking
+directions share one frequency (no cross-coupling between the modes is modelled).
 """
 
 from __future__ import annotations
@@ -66,12 +70,23 @@ class Balance:
     """
 
     def __init__(self, transducers, hub_height_m: float, mode_hz: float = 0.0,
-                 mode_damping: float = 0.05):
-        if mode_hz < 0 or not 0 < mode_damping < 1:
-            raise InputError(f"balance: mode_hz {mode_hz} must be >= 0 and mode_damping "
-                             f"{mode_damping} in (0, 1)")
-        self.mode_hz = float(mode_hz)
-        self.mode_damping = float(mode_damping)
+                 mode_damping: float = 0.05, vertical_mode_hz: float | None = None,
+                 vertical_damping: float | None = None, rocking_mode_hz: float | None = None,
+                 rocking_damping: float | None = None):
+        def pick(v, default):
+            return float(default if v is None else v)
+
+        vertical = (pick(vertical_mode_hz, mode_hz), pick(vertical_damping, mode_damping))
+        rocking = (pick(rocking_mode_hz, mode_hz), pick(rocking_damping, mode_damping))
+        common = (float(mode_hz), float(mode_damping))
+        for what, (hz, zeta) in (("mode", common), ("vertical mode", vertical),
+                                 ("rocking mode", rocking)):
+            if not (hz >= 0 and 0 < zeta < 1):
+                raise InputError(f"balance: stand {what} frequency {hz} Hz must be >= 0 and "
+                                 f"its damping {zeta} in (0, 1)")
+        self.mode_hz, self.mode_damping = common
+        #: (frequency Hz, damping ratio) of the stand mode each hub load excites, LOADS order
+        self.load_modes = (rocking, rocking, vertical, rocking, rocking, common)
         self.transducers = tuple(transducers)
         self.hub_height_m = float(hub_height_m)
         cols = []
@@ -96,28 +111,34 @@ class Balance:
         #: hub_loads = C @ readings  (6 x n), the header's calibration
         self.calibration = np.linalg.solve(shift, e) / gains[None, :]
 
-    def stand_gain(self, n: int, rotor_hz: float) -> complex:
-        """Dynamic amplification of the stand's structural mode at n/rev (1 if rigid).
+    def stand_gains(self, n: int, rotor_hz: float) -> np.ndarray:
+        """Dynamic amplification of each hub load (6,) at n/rev through its stand mode.
 
-        One mode shared by all six loads, ``H = 1 / (1 - r^2 + 2 i zeta r)``,
-        ``r = n f_rot / f_mode`` (single-degree-of-freedom base response).
+        ``H = 1 / (1 - r^2 + 2 i zeta r)``, ``r = n f_rot / f_mode`` (single-degree-of-freedom
+        base response); 1 for a load whose mode is rigid (0 Hz).
         """
-        if self.mode_hz <= 0:
-            return 1.0 + 0j
-        r = n * rotor_hz / self.mode_hz
-        return 1.0 / (1.0 - r * r + 2j * self.mode_damping * r)
+        out = np.ones(6, dtype=complex)
+        for k, (hz, zeta) in enumerate(self.load_modes):
+            if hz > 0:
+                r = n * rotor_hz / hz
+                out[k] = 1.0 / (1.0 - r * r + 2j * zeta * r)
+        return out
+
+    def stand_gain(self, n: int, rotor_hz: float, load: int = 2) -> complex:
+        """The amplification of one hub load (LOADS index, Fz by default) at n/rev."""
+        return complex(self.stand_gains(n, rotor_hz)[load])
 
     def dynamic(self, harmonics: np.ndarray, rotor_hz: float) -> np.ndarray:
-        """Hub-load harmonics (6, 2K+1) as the balance feels them through the stand mode.
+        """Hub-load harmonics (6, 2K+1) as the balance feels them through the stand modes.
 
         For ``x = c cos n psi + s sin n psi``: ``c' - i s' = H (c - i s)``. Real
         arithmetic on c and s, so complex-step inputs pass through.
         """
-        if self.mode_hz <= 0:
+        if all(hz <= 0 for hz, _ in self.load_modes):
             return harmonics
         out = harmonics.copy()
         for n in range(1, (harmonics.shape[-1] - 1) // 2 + 1):
-            h = self.stand_gain(n, rotor_hz)
+            h = self.stand_gains(n, rotor_hz)
             c, s = harmonics[..., 2 * n - 1], harmonics[..., 2 * n]
             out[..., 2 * n - 1] = h.real * c + h.imag * s
             out[..., 2 * n] = h.real * s - h.imag * c

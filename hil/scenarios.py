@@ -46,7 +46,9 @@ class BalanceSetup:
 
     ``authority_deg``: the offset / HHC amplitude the channel ranges must record without
     clipping. ``mode_hz``: frequency of the stand's structural mode (0: a rigid stand),
-    ``mode_damping`` its damping ratio.
+    ``mode_damping`` its damping ratio; ``vertical_mode_hz`` / ``vertical_damping`` (Fz) and
+    ``rocking_mode_hz`` / ``rocking_damping`` (Fx, Fy, Mx, My) set the stand's separate
+    vertical and rocking modes (None: the common mode's values; :mod:`hhcctl.hil.balance`).
     """
 
     transducers: tuple
@@ -56,6 +58,10 @@ class BalanceSetup:
     authority_deg: float = 0.3
     mode_hz: float = 0.0
     mode_damping: float = 0.05
+    vertical_mode_hz: float | None = None
+    vertical_damping: float | None = None
+    rocking_mode_hz: float | None = None
+    rocking_damping: float | None = None
 
 
 @dataclass(frozen=True)
@@ -171,10 +177,23 @@ def scenario_from_dict(name: str, entry: dict, defaults: dict | None = None) -> 
             headroom=float(d["balance"]["headroom"]),
             authority_deg=float(d["balance"]["authority_deg"]),
             mode_hz=float(d["balance"]["mode_hz"]),
-            mode_damping=float(d["balance"]["mode_damping"])),
+            mode_damping=float(d["balance"]["mode_damping"]),
+            **{k: _optional_float(d["balance"], k, name) for k in (
+                "vertical_mode_hz", "vertical_damping", "rocking_mode_hz", "rocking_damping")}),
         actuators=_build(Actuators, d["actuators"], "actuators"),
         disturbances=disturbances,
     )
+
+
+def _optional_float(section: dict, key: str, name: str) -> float | None:
+    """A number or null/absent (None) from a scenario section."""
+    v = section.get(key)
+    if v is None:
+        return None
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise InputError(f"scenario {name}: balance.{key} must be a number or null, got {v!r}") from None
 
 
 def load_scenario(name: str) -> Scenario:

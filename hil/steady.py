@@ -68,7 +68,11 @@ class SteadyModel:
                              f"'elastic', got {rp.model!r}")
         self.balance = Balance(scenario.balance.transducers, scenario.balance.hub_height_m,
                                mode_hz=scenario.balance.mode_hz,
-                               mode_damping=scenario.balance.mode_damping)
+                               mode_damping=scenario.balance.mode_damping,
+                               vertical_mode_hz=scenario.balance.vertical_mode_hz,
+                               vertical_damping=scenario.balance.vertical_damping,
+                               rocking_mode_hz=scenario.balance.rocking_mode_hz,
+                               rocking_damping=scenario.balance.rocking_damping)
         for b in scenario.balance.pitch_blades:
             if not 1 <= b <= self.nb:
                 raise InputError(f"scenario {scenario.name}: pitch blade {b} out of 1..{self.nb}")

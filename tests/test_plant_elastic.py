@@ -353,6 +353,30 @@ def test_stand_mode_amplifies_and_lags_each_harmonic():
     assert rigid.dynamic(hub, 17.5) is hub
 
 
+def test_stand_vertical_and_rocking_modes_act_on_their_own_loads():
+    # Issue 25: Fz excites the stand's vertical mode, Fx, Fy, Mx, My its rocking mode, each
+    # with its own frequency and damping; Mz keeps the common mode (rigid here).
+    from hhcctl.errors import InputError
+    from hhcctl.hil.balance import Balance
+
+    sc = load_scenario("hart2-forward-flight")
+    bal = Balance(sc.balance.transducers, sc.balance.hub_height_m, vertical_mode_hz=70.0,
+                  vertical_damping=0.1, rocking_mode_hz=140.0, rocking_damping=0.05)
+    hub = np.zeros((6, 2 * 8 + 1))
+    hub[:, 7] = 1.0                                   # every load's 4c = 1
+    out = bal.dynamic(hub, 17.5)
+    # Fz at the vertical resonance: 1 / (2 i zeta), amplitude 5, 90 deg lag
+    assert out[2, 7] == pytest.approx(0.0, abs=1e-12) and out[2, 8] == pytest.approx(5.0)
+    h = 1.0 / (1.0 - 0.25 + 2j * 0.05 * 0.5)         # rocking: r = 70/140
+    for k in (0, 1, 3, 4):
+        assert out[k, 7] == pytest.approx(h.real) and out[k, 8] == pytest.approx(-h.imag)
+    assert out[5, 7] == 1.0 and out[5, 8] == 0.0
+    with pytest.raises(InputError, match="rocking mode"):
+        Balance(sc.balance.transducers, sc.balance.hub_height_m, rocking_damping=1.5)
+    # the S4 scenario states both modes (estimates, docs/plant.md)
+    assert sc.balance.vertical_mode_hz == 120.0 and sc.balance.rocking_mode_hz == 120.0
+
+
 def test_s4_ranges_record_the_scenarios_hhc_authority(tmp_path):
     from hhcctl.hil.simulate import simulate
 
