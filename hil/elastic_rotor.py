@@ -232,6 +232,9 @@ class ElasticRotorModel:
         bl.tab_moment = (-ds.tab_moment_per_rad * math.radians(ds.tab_deg[i])
                          * self.tab_mask)
         bl.dm = ds.imbalance_kg[i] * ds.imbalance_radius_m[i]
+        # the imbalance mass rides on the blade's flap deflection at its radius
+        bl.imb_kg, bl.imb_r = float(ds.imbalance_kg[i]), float(ds.imbalance_radius_m[i])
+        bl.imb_phi = design.modes.flap(np.array([bl.imb_r]))[0][:, 0] if bl.imb_kg else None
         return bl
 
     def _build_design(self, i: int) -> _Blade:
@@ -325,6 +328,7 @@ class ElasticRotorModel:
         # operator is well conditioned, so the results agree with the LU's to rounding.
         bl.inv = np.linalg.inv(bl.system)
         bl.design = self._design_key(i)
+        bl.it = it
         return bl
 
     def _system_matrix(self, bl: _Blade) -> np.ndarray:
@@ -403,7 +407,22 @@ class ElasticRotorModel:
             lam0 = ct / (2 * math.sqrt(self.mu ** 2 + (self.inflow_fs + lam0) ** 2))
         self.wake_lam0 = lam0
         nb, N, nr, R = rp.blades, self.n_psi, self.r.size, self.R
-        self.wake = PrescribedWake(self.mu, self.inflow_fs, lam0, self.shift, N, nb, self.r)
+        if rp.wake_projection == "load":
+            # C_T, C_R, C_P per unit inflow on the blade: the lift -q |u_T| pg K[lambda]
+            # summed with the quadrature weights (times r sin psi, r cos psi for the moments)
+            wts = self.w[None, :] * self.lift_gain
+            fun = np.stack([wts, wts * self.r[None, :] * np.sin(self.psi)[:, None],
+                            wts * self.r[None, :] * self.cos_psi[:, None]])      # (3, N, Nr)
+            # G[f, psi, j] = (K_j^T fun[f, :, j])[psi]
+            g = np.einsum("jab,faj->fbj", self.kus, fun).reshape(3, N * nr)
+        elif rp.wake_projection == "least-squares":
+            g = None
+        else:
+            raise InputError(f"rotor.wake_projection must be 'least-squares' or 'load', "
+                             f"got {rp.wake_projection!r}")
+        self.wake_functionals = g
+        self.wake = PrescribedWake(self.mu, self.inflow_fs, lam0, self.shift, N, nb, self.r,
+                                   core=rp.wake_core, load_functionals=g)
         self.j_gamma = int(np.argmin(np.abs(self.r - 0.9)))
         j = self.j_gamma
         self.gamma_gain = self.q_lift / (rp.air_density * self.omega ** 2 * R ** 3)
@@ -586,7 +605,7 @@ class ElasticRotorModel:
         # a complex step that moves one blade's offset breaks the equality and solves all.
         solve = [0] if self._identical and bool(np.all(theta == theta[:1])) else list(range(nb))
         out = {k: [] for k in ("shear_z", "flap_moment", "radial", "lag", "torque",
-                               "tip_flap", "tip_twist", "tip_lag", "lift_r")}
+                               "tip_flap", "tip_twist", "tip_lag", "lift_r", "torsion")}
         lam_b = [lam] * len(solve)
         if self.wake is not None:
             j = self.j_gamma
@@ -606,6 +625,14 @@ class ElasticRotorModel:
             shear_z = fz_aero - om2 * (bl.int_mphi @ ddq[:nf] - bl.int_mx * tdd - bl.int_mxt * ddq[nf])
             flap_moment = (mf_aero - om2 * (bl.int_mrphi @ ddq[:nf] - bl.int_mrx * tdd - bl.int_mrxt * ddq[nf])
                            - om2 * (bl.int_mrphi @ q[:nf]))
+            if self.rotor.complete_hub_loads:
+                if bl.imb_phi is not None:
+                    # the imbalance mass's flap inertia and the moment of its centrifugal
+                    # force at the deflected height (as -int m Omega^2 r w for the blade)
+                    w_m, wdd_m = bl.imb_phi @ q[:nf], bl.imb_phi @ ddq[:nf]
+                    shear_z = shear_z - om2 * bl.imb_kg * wdd_m
+                    flap_moment = flap_moment - om2 * bl.imb_kg * bl.imb_r * (wdd_m + w_m)
+                out["torsion"].append(self._root_torsion(bl, theta[b], q, dq, ddq, lift, w_eff))
             # In-plane airloads (direction of rotation): induced and profile drag.
             ft = -(self.q_lift * self.sgn_ut * up * w_eff + self.q_drag * self.ut * self.abs_ut)
             # Lag mode: airloads plus the Coriolis force of flapping (second order).
@@ -638,9 +665,45 @@ class ElasticRotorModel:
             out["lift_r"].append((fz_aero, mf_aero))
         if len(solve) < nb:
             out = {k: v * nb for k, v in out.items()}
+        if not out["torsion"]:
+            del out["torsion"]
         res = {k: np.array(v) for k, v in out.items() if k != "lift_r"}
         res["aero"] = out["lift_r"]
         return res
+
+    def _root_torsion(self, bl: _Blade, theta_c, q, dq, ddq, lift, circ) -> np.ndarray:
+        """Root torsion (pitch-axis) moment the blade puts on the hub, N m, nose up (n_psi,).
+
+        Force summation of every distributed moment about the elastic axis: aerodynamic
+        (lift at ``ac_offset_m``, tab, apparent-mass or quasi-steady damping moment, with
+        the elastic deflections' parts), the section's pitch inertia and propeller moment
+        ``-I_theta Omega^2 (theta'' + theta)`` of the total pitch, and the c.g.-offset
+        mass's inertial and centrifugal moments, the same terms as the torsion equation's.
+        """
+        nf = self.nf
+        R, om2 = self.R, self.omega ** 2
+        tdd = self.d2 @ theta_c
+        dth = self.d1 @ theta_c
+        qt, dqt, ddqt = q[nf], dq[nf], ddq[nf]
+        ws, rs = self.ws, self.rs
+        th_s = theta_c[:, None] + self.twist_s[None, :] + qt[:, None] * bl.tor_s[None, :]
+        thdd_s = tdd[:, None] + ddqt[:, None] * bl.tor_s[None, :]
+        wdd_s = ddq[:nf].T @ bl.phi_s[:nf]
+        w_s = q[:nf].T @ bl.dphi_s[:nf]                                     # slope w'
+        inertial = (-(bl.it * (thdd_s + th_s)) @ ws
+                    + (bl.m * bl.x_i * (wdd_s + rs[None, :] * w_s)) @ ws)
+        # aerodynamic moment per length about the elastic axis
+        aut = self.abs_ut
+        mom = (self.rotor.ac_offset_m * self.q_lift * aut * circ
+               + self.q_moment * self.ut * self.lift_gain * bl.tab_moment[None, :])
+        rate = dth[:, None] + dqt[:, None] * bl.tor_a[None, :]
+        if self.am is None:
+            mom = mom - self.q_moment * aut * (np.pi / 8) * self.c_over_r * rate
+        else:
+            wdd_a = ddq[:nf].T @ bl.phi_a[:nf]
+            acc = tdd[:, None] + ddqt[:, None] * bl.tor_a[None, :]
+            mom = mom + om2 * self.am.moment(R * aut, wdd_a, rate, acc)
+        return om2 * inertial + R * (mom @ self.w)
 
     def _blade_index(self) -> np.ndarray:
         nb = self.rotor.blades
@@ -672,7 +735,12 @@ class ElasticRotorModel:
         fy = (fr * s + ft * c).sum(0)
         fz = take["shear_z"].sum(0)
         mf = take["flap_moment"]
-        return np.stack([fx, fy, fz, (mf * s).sum(0), (-mf * c).sum(0), take["torque"].sum(0)])
+        mx, my = (mf * s).sum(0), (-mf * c).sum(0)
+        if "torsion" in bl:
+            # the root torsion moment acts about the blade's radial axis (cos, sin, 0)
+            mt = np.take_along_axis(bl["torsion"], idx, axis=1)
+            mx, my = mx + (mt * c).sum(0), my + (mt * s).sum(0)
+        return np.stack([fx, fy, fz, mx, my, take["torque"].sum(0)])
 
     def thrust(self, u, state):
         """Mean vertical hub force Fz, N."""

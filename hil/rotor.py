@@ -102,6 +102,15 @@ class RotorParameters:
         Theodorsen's apparent-mass lift and quarter-chord moment
         (:class:`hhcctl.hil.unsteady_aero.ApparentMass`); else only the quasi-steady
         circulatory pitch damping.
+    complete_hub_loads : bool
+        Elastic model: the blades' root torsion moments in the hub Mx/My and the imbalance
+        masses' flap inertia and centrifugal flap moment (issue 25); off, the hub loads of
+        issue 16 (``docs/plant.md``, "Root and hub loads").
+    wake_core : float
+        Tip-vortex core radius of the prescribed wake, R.
+    wake_projection : {"least-squares", "load"}
+        How the wake's part that Pitt-Peters carries is removed: least squares over the
+        disc, or along the thrust and moment functionals so the wake adds no mean lift.
     """
 
     blades: int = 4
@@ -133,6 +142,9 @@ class RotorParameters:
     speed_of_sound_m_s: float = 340.3
     mach_cap: float = 0.9
     noncirculatory: bool = False
+    complete_hub_loads: bool = False
+    wake_core: float = 0.05
+    wake_projection: str = "least-squares"
 
     @property
     def omega(self) -> float:

@@ -100,6 +100,9 @@ class PrescribedWake:
         Wake age kept, revolutions.
     core : float
         Core radius, R.
+    load_functionals : ndarray (3, n_psi * Nr), optional
+        Thrust, roll and pitch-moment functionals of an inflow field: remove the
+        Pitt-Peters span so that these vanish on the remainder (None: least squares).
     near_age_deg : float
         A blade's own vortex younger than this is left out (its near wake is the tip
         loss of the lifting line).
@@ -112,7 +115,7 @@ class PrescribedWake:
     """
 
     def __init__(self, mu, lam_fs, lam0, psi_shift, n_psi, n_blades, x, revs=1.5,
-                 core=0.05, near_age_deg=30.0):
+                 core=0.05, near_age_deg=30.0, load_functionals=None):
         n_age = int(round(revs * n_psi))
         geo = wake_geometry(mu, lam_fs, lam0, n_psi, n_age)          # (N, A+1, 3)
         nr = x.size
@@ -143,10 +146,18 @@ class PrescribedWake:
                     where = (np.arange(n_psi)[:, None], np.arange(nr)[None, :], col[:, None])
                     np.add.at(infl[d], where, wgt * v[:, :, age])
                     np.add.at(infl_z[d], where, wgt * vz[:, :, age])
-        # Remove what Pitt-Peters carries: the span of (1, x sin psi, x cos psi) per blade.
+        # Remove what Pitt-Peters carries: the span of (1, x sin psi, x cos psi) per blade,
+        # by least squares, or (load_functionals G, (3, n_psi * Nr)) obliquely along that
+        # span so that the remainder has no first-order thrust, roll or pitch moment,
+        # G (field - B c) = 0: the wake then adds harmonics, not lift.
         basis = np.stack([np.ones((n_psi, nr)), x[None, :] * np.sin(psi)[:, None],
                           x[None, :] * np.cos(psi)[:, None]], axis=-1).reshape(-1, 3)
-        self._basis, self._basis_pinv = basis, np.linalg.pinv(basis)
+        if load_functionals is None:
+            coef = np.linalg.pinv(basis)
+        else:
+            g = np.asarray(load_functionals, dtype=float)
+            coef = np.linalg.solve(g @ basis, g)
+        self._basis, self._basis_pinv = basis, coef
         flat = infl.reshape(n_blades, n_psi * nr, n_psi)
         self.influence = flat - np.einsum("pc,dck->dpk", basis,
                                           np.einsum("cq,dqk->dck", self._basis_pinv, flat))
@@ -155,5 +166,6 @@ class PrescribedWake:
         self.geometry = geo
 
     def project(self, field: np.ndarray) -> np.ndarray:
-        """Least-squares part of a flattened (psi, station) field in (1, x sin psi, x cos psi)."""
+        """The part of a flattened (psi, station) field in (1, x sin psi, x cos psi) that
+        Pitt-Peters carries (least squares, or along the load functionals)."""
         return self._basis @ (self._basis_pinv @ field)

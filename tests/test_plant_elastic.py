@@ -353,6 +353,64 @@ def test_stand_mode_amplifies_and_lags_each_harmonic():
     assert rigid.dynamic(hub, 17.5) is hub
 
 
+def test_root_torsion_moment_is_the_propeller_moment_plus_the_lift_at_the_ac():
+    # Issue 25: the blades' root torsion moments enter the hub Mx/My (complete_hub_loads).
+    # Known answer in steady hover for a blade stiff in torsion with its aerodynamic centre
+    # 5 mm ahead of the elastic axis: the propeller moment of the section pitch inertia,
+    # -Omega^2 I_theta int_root^R (theta_0 + theta_tw (r/R - 0.75)) dr, plus e times the
+    # blade's lift (apparent-mass and damping moments vanish in a steady state). What is
+    # left is the stiffened blade's elastic twist's own propeller moment (bounded by its
+    # tip twist over the whole beam) and rounding.
+    rp = dataclasses.replace(RotorParameters(), model="elastic", compressibility=True,
+                             noncirculatory=True, complete_hub_loads=True, gj=112.0e6,
+                             ac_offset_m=0.005)
+    m = ElasticRotorModel(rp, FlightCondition(), Dissimilarity())
+    u = np.zeros(n_applied(4))
+    u[0] = 6.0
+    state = m.solve_inflow(u)
+    bl = m.blade_loads(u, state)
+    R, om2, r0 = rp.radius_m, rp.omega ** 2, rp.beam_root * rp.radius_m
+    th0, tw = math.radians(6.0), math.radians(rp.twist_deg)
+    pitch_int = th0 * (R - r0) + tw * ((R * R - r0 * r0) / (2 * R) - 0.75 * (R - r0))
+    expected = -om2 * rp.torsion_inertia * pitch_int + rp.ac_offset_m * bl["aero"][0][0]
+    bound = (om2 * rp.torsion_inertia * (R - r0) * np.max(np.abs(bl["tip_twist"][0]))
+             + 64 * np.finfo(float).eps * np.max(np.abs(expected)))
+    assert np.max(np.abs(bl["torsion"][0] - expected)) < bound
+    assert abs(rp.ac_offset_m * bl["aero"][0][0].mean()) > 1.0      # N m: the lift's part counts
+    # identical blades: the four equal moments cancel in the hub's Mx/My
+    hub = m.hub_time(u, state)
+    off = ElasticRotorModel(dataclasses.replace(rp, complete_hub_loads=False), FlightCondition(),
+                            Dissimilarity()).hub_time(u, state)
+    scale = np.max(np.abs(bl["flap_moment"])) + np.max(np.abs(bl["torsion"]))
+    np.testing.assert_allclose(hub[3:5], off[3:5], rtol=0, atol=64 * np.finfo(float).eps * scale)
+
+
+def test_wake_adds_harmonics_not_lift_with_the_load_projection():
+    # Issue 25: the part of the wake's inflow that Pitt-Peters already carries is removed
+    # along the span of (1, x sin psi, x cos psi) so that what is left has no thrust, roll
+    # or pitch moment on the blade (exactly, to rounding, for the lift's direct response);
+    # the unweighted least-squares removal leaves 2.5 % of mean thrust in.
+    sc = load_scenario("hart2-forward-flight")
+    u = np.zeros(n_applied(4))
+    u[:3] = (10.40, 2.93, -4.78)                        # the S4 trim (least squares)
+    thrust = {}
+    for wake, proj in (("none", "least-squares"), ("beddoes", "least-squares"),
+                       ("beddoes", "load")):
+        rp = dataclasses.replace(sc.rotor, wake=wake, wake_projection=proj)
+        m = ElasticRotorModel(rp, sc.condition, sc.dissimilarity, trim_thrust_N=sc.trim.thrust_N)
+        thrust[wake, proj] = m.steady_hub(u)[0][2].mean()
+        if proj == "load":
+            g = m.wake_functionals
+            for infl in m.wake.influence:
+                left = g @ infl
+                scale = np.abs(g) @ np.abs(infl)
+                assert np.all(np.abs(left) <= g.shape[1] * np.finfo(float).eps * scale)
+    base = thrust["none", "least-squares"]
+    assert thrust["beddoes", "least-squares"] / base - 1 > 0.02
+    # what remains is the blade's flap response to the wake's harmonics (0.16 % measured)
+    assert abs(thrust["beddoes", "load"] / base - 1) < 0.003
+
+
 def test_stand_vertical_and_rocking_modes_act_on_their_own_loads():
     # Issue 25: Fz excites the stand's vertical mode, Fx, Fy, Mx, My its rocking mode, each
     # with its own frequency and damping; Mz keeps the common mode (rigid here).
@@ -560,3 +618,23 @@ def test_blades_of_one_design_are_built_once_and_equal_their_own_build():
     np.testing.assert_array_equal(mt.blades[1].inv, own.inv)
     np.testing.assert_array_equal(mt.blades[3].tab, mt._with_own_terms(own, 3).tab)
     assert mt.blades[1].tab.max() > 0 and mt.blades[0].tab.max() == 0    # own tab kept
+
+
+def test_sensitivity_reference_row_is_the_scenarios_own_4rev(tmp_path):
+    # `hhcctl plant sensitivity`: the first row is the trimmed scenario's own Fz 4/rev (the
+    # plant's, through the stand); a variant that drops the third flap mode moves it.
+    from hhcctl.hil.sensitivity import DEFAULT_VARIANTS, vibration_sensitivity
+
+    res = vibration_sensitivity("hart2-forward-flight", variants=DEFAULT_VARIANTS[:2])
+    ref, two = res.rows
+    h = RotorPlant("hart2-forward-flight").steady_harmonics()
+    # both trimmed alike; their inflow solves stop at 1e-12 in lambda (0.009 at S4): 1e-10
+    assert ref.balance_N == pytest.approx(math.hypot(h["Fz.4c"], h["Fz.4s"]), rel=1e-9)
+    assert ref.change_percent == 0.0 and ref.percent_of_thrust == pytest.approx(
+        100 * ref.hub_N / h["Fz.0"], rel=1e-9)
+    assert abs(two.change_percent) > 20.0
+    from click.testing import CliRunner
+    from hhcctl.cli import cli
+
+    r = CliRunner().invoke(cli, ["plant", "sensitivity", "--scenario", "ideal-hover"])
+    assert r.exit_code == 2 and "rigid" in r.output and "Traceback" not in r.output
