@@ -866,7 +866,9 @@ class Rig:
         header = self.plant.header(test_point=rec.test_point)
         # Stamped with the rig's clock: the first recorded revolution's pulse is at
         # start_utc, and the pulse times count from it (the format's "ns after start_utc").
-        header["start_utc"] = utc_stamp(rec.start_ns)
+        # Microseconds: a fast emulated rig records more than one point per millisecond's
+        # worth of wall time apart, and identification orders points by start_utc.
+        header["start_utc"] = utc_stamp(rec.start_ns, digits=6)
         cat["t_pulse_ns"] = cat["t_pulse_ns"] - cat["t_pulse_ns"][0]
         header["rig"] = {"record_id": rec.record_id, "settled": rec.settled,
                          "waited_revs": rec.waited, "scenario": self.scenario}

@@ -36,17 +36,20 @@ MAX_INPUT_DEG = 10.0
 _TEST_POINT = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")
 
 
-def utc_stamp(ns: int | None = None) -> str:
-    """A recording's ``start_utc``: ISO 8601 UTC to the millisecond, ``Z``-suffixed.
+def utc_stamp(ns: int | None = None, digits: int = 3) -> str:
+    """A recording's ``start_utc``: ISO 8601 UTC, ``Z``-suffixed.
 
     Parameters
     ----------
     ns : int, optional
         Nanoseconds since 1970 UTC; the wall clock now by default.
+    digits : int
+        Decimals of the seconds, 1..9 (3: milliseconds, as the format's example).
     """
     ns = time.time_ns() if ns is None else int(ns)
     t = _dt.datetime.fromtimestamp(ns // 1_000_000_000, _dt.timezone.utc)
-    return t.strftime("%Y-%m-%dT%H:%M:%S") + f".{ns // 1_000_000 % 1000:03d}Z"
+    frac = f"{ns % 1_000_000_000:09d}"[:int(digits)]
+    return t.strftime("%Y-%m-%dT%H:%M:%S") + f".{frac}Z"
 
 
 def parse_start(text: str) -> int:

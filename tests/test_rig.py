@@ -421,8 +421,8 @@ def test_recordings_are_stamped_with_the_rigs_wall_clock(tmp_path):
                                                "test_point": "TP-W"})[1].payload["name"])
         wall[0] += 61_000_000_000
     first, second = (read_tdx(tmp_path / "export" / n) for n in names)
-    assert first.start_utc == "2026-05-12T10:31:05.123Z"
-    assert second.start_utc == "2026-05-12T10:32:06.123Z"
+    assert first.start_utc == "2026-05-12T10:31:05.123000Z"
+    assert second.start_utc == "2026-05-12T10:32:06.123000Z"
     assert int(first.t_pulse_ns[0]) == 0 == int(second.t_pulse_ns[0])
     assert np.all(np.diff(second.t_pulse_ns.astype(np.int64)) > 0)
 
