@@ -15,9 +15,11 @@ name, its version, the analysis options and a run token; the two files of one ru
 the token, so a reader refuses a pair that does not belong together.
 
 Each file detects its own damage: its pages carry CRC-32 checksums (verified on every
-read), and its state metadata holds its row count and the SHA-256 of everything before
-its footer (the magic, every page header and page), checked by :func:`open_campaign`
-before a table is trusted. A file that fails either is refused with one line naming it.
+read); its state metadata holds its row count, the SHA-256 of everything before its
+footer (the magic, every page header and page) and of its description; and the footer
+carries its own SHA-256 (:func:`_seal_footer`), checked byte for byte before pyarrow
+decodes it. :func:`open_campaign` checks all of it before a table is trusted; a file that
+fails is refused with one line naming it.
 
 Values are taken from :meth:`AnalysisResult.to_json` (the ``analyze --json`` document)
 and nothing else, so a row is the JSON entry by construction. pyarrow's
@@ -67,10 +69,12 @@ SCHEMA_VERSION = 2
 #: Parquet key-value metadata key holding the JSON description of the table.
 METADATA_KEY = b"hhcctl.campaign"
 #: Parquet file key-value metadata key of the table's state, JSON ``{"complete": bool,
-#: "recordings": int, "rows": int, "data_bytes": int, "data_sha256": str}``: ``complete``
-#: is false for a checkpoint or a run that stopped early (``--resume`` finishes it);
-#: ``rows`` counts this file's rows; ``data_sha256`` is the SHA-256 of its first
-#: ``data_bytes`` bytes, everything before the footer.
+#: "recordings": int, "rows": int, "data_bytes": int, "data_sha256": str,
+#: "description_sha256": str, "footer_sha256": str}``: ``complete`` is false for a
+#: checkpoint or a run that stopped early (``--resume`` finishes it); ``rows`` counts this
+#: file's rows; ``data_sha256`` is the SHA-256 of its first ``data_bytes`` bytes,
+#: everything before the footer; ``description_sha256`` that of its ``hhcctl.campaign``
+#: document; ``footer_sha256`` that of the footer itself (:func:`_seal_footer`).
 STATE_KEY = "hhcctl.campaign.state"
 #: Rows buffered before a row group is written (bounds the driver's memory).
 ROW_GROUP_ROWS = 32768
