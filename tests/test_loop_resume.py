@@ -232,13 +232,15 @@ def tamper_cases(n: int) -> dict:
 
 
 def _files(d):
-    return {p: file_sha256(p) for p in d.rglob("*") if p.is_file() and p.name != "loop.lock"}
+    # the lock and the live timeline (run.mcap, hhcctl.live) are not the run's record
+    return {p: file_sha256(p) for p in d.rglob("*")
+            if p.is_file() and p.name not in ("loop.lock", "run.mcap")}
 
 
 def resume_cli(key, wd):
-    """``hhcctl loop --resume WD --key KEY``: exit code and output."""
+    """``hhcctl loop --resume WD --key KEY``: exit code and what it said on stderr."""
     r = CliRunner().invoke(cli, ["loop", "--resume", str(wd), "--key", str(key)])
-    return r.exit_code, r.output.strip()
+    return r.exit_code, r.stderr.strip()
 
 
 def tampered_resume(src, dst, key, how, words) -> str:

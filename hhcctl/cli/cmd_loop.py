@@ -137,9 +137,12 @@ def loop_cmd(rig, key_path, timeout_s, mode, limit, ident_points, steps, target,
             res = run_loop(settings, resume=bool(resume), on_event=printer, confirm=confirm,
                            on_progress=bar,
                            on_journal=session.journal_listener(settings.workdir) if session else None)
-    finally:
+    except BaseException:
         if session is not None:
-            report_live(session)
+            session.close()       # an error is one line: the timeline is not reported over it
+        raise
+    if session is not None:
+        report_live(session)
     if as_json:
         echo_json(dataclasses.asdict(res))
     else:
@@ -188,9 +191,12 @@ def demo_cmd(workdir, hhc, speed, seed, no_plots, limit, model_error, steps, liv
         res = run_demo(workdir, hhc=hhc, speed=speed, seed=seed, on_event=_printer_to(err=as_json),
                        plots=not no_plots, limit=limit, model_error=err, steps=steps,
                        observer=session)
-    finally:
+    except BaseException:
         if session is not None:
-            report_live(session)
+            session.close()       # an error is one line: the timeline is not reported over it
+        raise
+    if session is not None:
+        report_live(session)
     if as_json:
         import dataclasses
 
