@@ -44,7 +44,7 @@ from hhcctl.controls import (CONSTRAINTS, MODES, ControlLimits, control_labels,
 from hhcctl.errors import FormatError, InputError, RefusedError
 
 __all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256", "canonical_tag", "signing_key",
-           "propose", "check_resolves"]
+           "propose", "propose_next", "check_resolves"]
 
 FORMAT = "hhcctl-proposal"
 VERSION = 2
@@ -424,9 +424,10 @@ def check_resolves(tm, obs) -> None:
 
     A rank-0 T (every direction below the rank rule's noise) truncates to round-off: its
     "optimum" is a corner of the limits chosen by noise. A T whose effective rank fell
-    below the rank it had when it was identified (``quality.rank``, recorded by
-    :func:`hhcctl.pipelines.identification.identify`) has lost a direction to its own
-    uncertainty: a step along what remains would be solved from a model that no longer
+    below the rank it had when it was identified (``quality.rank.resolved``, recorded by
+    :func:`hhcctl.pipelines.identification.identify`: the directions resolved with a
+    margin, at least twice the threshold, so that a marginal direction crossing it under
+    a gain change is not a refusal) has lost a direction to its own uncertainty: a step along what remains would be solved from a model that no longer
     describes what it did. Both are refusals, not steps.
 
     Parameters
@@ -448,12 +449,12 @@ def check_resolves(tm, obs) -> None:
                            f"{obs.noise[0]:.3g}, rank rule {obs.snr_min:g}x): no step from it; "
                            "identify again", tm.path)
     ident = (tm.quality or {}).get("rank") or {}
-    want, snr = ident.get("effective_rank"), ident.get("snr_min", RANK_SNR)
+    want, snr = ident.get("resolved", ident.get("effective_rank")), ident.get("snr_min", RANK_SNR)
     if isinstance(want, int) and isinstance(snr, (int, float)) and snr > 0:
         now = obs.rank if float(snr) == obs.snr_min else tm.observability(float(snr)).rank
         if now < want:
             raise RefusedError(f"T resolves {now} of {n} control directions, below the {want} "
-                               f"it resolved when identified: its uncertainty grew past the "
+                               f"it resolved clearly when identified: its uncertainty grew past the "
                                "gain of a direction; no step from it; identify again", tm.path)
 
 
@@ -463,7 +464,7 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
             min_adjust: float | None = None, solver: str | None = None,
             w_F=None, w_gamma=None, w_dgamma=None, defaults: dict | None = None,
             allow_unsteady: bool = False, settle="auto", rank_snr: float | None = None,
-            step_gain: float = 1.0) -> Proposal:
+            step_gain: float = 1.0, measured=None) -> Proposal:
     """The next control vector from a T file and the current recording.
 
     Parameters
@@ -494,6 +495,10 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         ``step_gain * F_k`` (it aims to remove that fraction of the loads; limits and
         weights unchanged, the answer verified as always). The prediction is then
         ``F_k + T dgamma``.
+    measured : AnalysisResult, optional
+        The recording's analysis already made (the loop's one measured point, covering
+        T's rows): its coefficients and steady verdict are used, the recording is not
+        analysed again (``settle`` is then the analysis's).
 
     Returns
     -------
@@ -520,8 +525,8 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
     tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
     # Exactly T's signals (hub loads among them resolve by name): the steady verdict must
     # not hinge on a load the controller does not use.
-    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals),
-                  settle=settle)
+    res = measured if measured is not None else analyze(
+        recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals), settle=settle)
     if not res.steady and not allow_unsteady:
         raise RefusedError("current recording is not steady: " + "; ".join(res.unsteady()),
                            str(recording))
@@ -542,6 +547,20 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         constraint=constraint, form=form, max_step=max_step, min_adjust=min_adjust,
         w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp,
         weight_T=tm.active)
+    P_ = None if tm.P is None else np.asarray(tm.P, float)
+    nv_ = None if tm.noise_var is None else np.asarray(tm.noise_var, float)
+    if get("cautious", None) and P_ is not None and nv_ is not None \
+            and P_.shape == (len(labels),) * 2 and np.all(np.isfinite(P_)) \
+            and np.all(np.isfinite(nv_)):
+        # the expected extra load norm of the step from T's own error (cov(T[i,:]) =
+        # sigma_i^2 P): the change shrinks where T is uncertain, not where it is known
+        w = np.asarray(spec.w_F, dtype=float)
+        if w.ndim == 0:
+            w = np.array([0.0 if r.endswith(".0") else float(w) for r in tm.rows])
+        # within the observable directions only: coupled to the truncated ones, it would
+        # buy a lower cost by moving where T predicts nothing
+        Pk = obs.directions[:obs.rank].T @ obs.directions[:obs.rank]
+        spec.cautious = float(np.sum(w * nv_)) * (Pk @ P_ @ Pk)
     if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
         # HHC harmonics leave the mean thrust alone to first order; nothing to hold
         spec.thrust = "free"
@@ -586,7 +605,7 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
 
 def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
                     loads_at_target: dict | None = None, constraint: str = "l1",
-                    thrust_compensation: bool = False) -> Proposal:
+                    thrust_compensation: bool = False, measured=None) -> Proposal:
     """A proposal that goes back to controls already flown (the divergence guard's revert).
 
     It passes through the same approval and push path as a controller proposal; nothing
@@ -608,6 +627,8 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
         ``label -> value`` measured at ``gamma_to``.
     constraint : str
     thrust_compensation : bool
+    measured : AnalysisResult, optional
+        The recording's analysis already made (covering T's rows); not analysed again.
     """
     import datetime as dt
 
@@ -616,7 +637,8 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
-    res = analyze(recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals))
+    res = measured if measured is not None else analyze(
+        recording, harmonics=tuple(tm.harmonics) or (1,), signals=list(tm.signals))
     F = res.vector(tm.rows)
     labels = tm.control_labels
     gamma_prev = gamma_from_controls(res.controls, tm.mode, str(recording))
@@ -643,3 +665,75 @@ def revert_proposal(tmatrix, recording, gamma_to, limit: float, *, reason: str,
         created_utc=dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
         .replace("+00:00", "Z"),
         extra={"revert": {"reason": reason}})
+
+
+def propose_next(tmatrix, recording, limit: float, *, step_gain: float | None = None,
+                 settings=None, **kw) -> Proposal:
+    """``hhcctl solve``: the next proposal under the step policy (docs/loop.md).
+
+    The policy's state is rebuilt from T's update history
+    (:meth:`hhcctl.pipelines.step_policy.StepPolicy.from_tmatrix`); which rule applies
+    depends on where ``recording`` stands in it:
+
+    * T's last point, after an update (``identify --prior``, or the anchor of a T on a
+      new rotor, ``identify --prior T --base BASELINE``): the policy decides: the first
+      step's gain (``first-step``), the step with its gain (``relaxed``, ``held``,
+      ``damped``), the revert to the best controls recorded (``revert``, a revert
+      proposal), or a refusal (``stop``);
+    * any other recording (a T as identified, the paper's frozen-T steps): a full step
+      (``full``).
+
+    ``proposal.extra["policy"]`` records ``{action, gain, revert_to, rule, reason}``.
+
+    Parameters
+    ----------
+    tmatrix : str, Path or TMatrix
+    recording : str or Path
+    limit : float
+    step_gain : float, optional
+        The operator's own step gain (rule ``operator``); a revert or a stop still holds.
+    settings : PolicySettings, optional
+    **kw
+        :func:`propose`'s controller settings.
+
+    Raises
+    ------
+    RefusedError
+        The policy stops (a second divergence in a row), T has no noise variance, or
+        :func:`propose`'s refusals.
+    """
+    from hhcctl.pipelines.step_policy import NextStep, StepPolicy
+    from hhcctl.pipelines.tmatrix import TMatrix
+
+    tm = tmatrix if isinstance(tmatrix, TMatrix) else TMatrix.read(tmatrix)
+    updates = [u for u in (tm.parameters or {}).get("updates", [])
+               if isinstance(u, dict) and u.get("kind") in ("step", "anchor")]
+    last = (tm.last_point or {}).get("sha256")
+    if updates and file_sha256(recording) == last:
+        nxt = StepPolicy.from_tmatrix(tm, settings).next()
+    else:
+        nxt = NextStep("step", 1.0, None, "full",
+                       "no step history of T ends at this recording: a full step as "
+                       "identified (identify --prior after each step, or --base to anchor "
+                       "a T on a new rotor first, lets the step policy judge the steps)")
+    if nxt.action == "stop":
+        raise RefusedError(f"step policy: {nxt.reason}", tm.path)
+    if nxt.action == "revert":
+        best = pol.state.best_F
+        prop = revert_proposal(tm, recording, nxt.revert_to, limit,
+                               reason=nxt.reason,
+                               loads_at_target=None if best is None
+                               else dict(zip(tm.rows, best)),
+                               constraint=kw.get("constraint") or "l1",
+                               thrust_compensation=bool(
+                                   kw["thrust_compensation"]
+                                   if kw.get("thrust_compensation") is not None
+                                   else tm.operating_point.get("thrust_compensation", False)))
+    else:
+        if step_gain is not None:
+            nxt = NextStep("step", float(step_gain), None, "operator",
+                           f"the operator's step gain {float(step_gain):.2g} (the policy "
+                           f"would take {nxt.gain:.2g}: {nxt.rule})")
+        prop = propose(tm, recording, limit, step_gain=nxt.gain, **kw)
+    prop.extra["policy"] = nxt.to_json()
+    return prop

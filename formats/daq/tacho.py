@@ -34,9 +34,11 @@ HYSTERESIS_FRACTION = 0.1
 HYSTERESIS_NOISE_SIGMAS = 4.0
 #: A tacho's low and high levels (0.1 and 99.9 percentiles) must lie at least this many
 #: noise rms apart. Gaussian noise alone spans 6.2 rms between those percentiles; a pulse
-#: of swing A adds A, and the Schmitt band of +-4 rms needs A > 2 x (4 + 4) rms with a
-#: plateau's own +-4 rms kept clear of it: 16 + 6.2, rounded up.
-MIN_SWING_NOISE_RMS = 25.0
+#: of swing A spans about A + 5.5 rms. A false pulse needs the noise to carry the signal
+#: across the whole Schmitt band (A/2 + 4 rms from a plateau) and a missed one needs the
+#: pulse's plateau to stay below the band's far edge, so from A = 9-10 rms a pulse train
+#: is counted without either: 15, well over twice what noise alone gives.
+MIN_SWING_NOISE_RMS = 15.0
 #: Rotor speeds a tacho may show when neither the map nor ``--rotor-hz`` gives a nominal:
 #: full-scale main rotors turn at 3-7 Hz (Bo105 7.0 Hz, CH-53 3.1 Hz), model rotors at
 #: 10-40 Hz (the DLR Bo105 model 17.5 Hz), tail rotors up to about 50 Hz; the format's
@@ -64,10 +66,12 @@ class TachoLevels:
     low, high : float
         The 0.1 and 99.9 percentiles, the channel's unit.
     noise_rms : float
-        Robust noise estimate: ``1.4826 * median |x[i+1] - x[i]| / sqrt(2)`` (the median of
-        the per-block values). The pulse edges are a small share of the differences and
-        do not move the median; a slow signal (a once-per-revolution sine) adds its slope,
-        far below its swing at any DAQ rate.
+        Robust noise estimate from second differences,
+        ``1.4826 * median |x[i+2] - 2 x[i+1] + x[i]| / sqrt(6)`` (the median of the
+        per-block values; white noise of rms s gives second differences of rms
+        ``sqrt(6) s``). The pulse edges are a small share of the differences and do not
+        move the median; a slow signal (a once-per-revolution sine) adds only its
+        curvature, ``(2 pi / samples per revolution)^2`` of its amplitude.
     """
 
     low: float
@@ -96,9 +100,9 @@ def tacho_levels(source, ch) -> TachoLevels:
         lo, hi = np.percentile(v, [0.1, 99.9])
         lows.append(lo)
         highs.append(hi)
-        if len(v) > 1:
-            d = np.abs(np.diff(v[:_NOISE_SAMPLES + 1]))
-            noise.append(float(np.median(d)) * 1.4826 / np.sqrt(2.0))
+        if len(v) > 2:
+            d = np.abs(np.diff(v[:_NOISE_SAMPLES + 2], 2))
+            noise.append(float(np.median(d)) * 1.4826 / np.sqrt(6.0))
     return TachoLevels(float(min(lows)), float(max(highs)),
                        float(np.median(noise)) if noise else 0.0)
 
