@@ -424,9 +424,10 @@ def check_resolves(tm, obs) -> None:
 
     A rank-0 T (every direction below the rank rule's noise) truncates to round-off: its
     "optimum" is a corner of the limits chosen by noise. A T whose effective rank fell
-    below the rank it had when it was identified (``quality.rank``, recorded by
-    :func:`hhcctl.pipelines.identification.identify`) has lost a direction to its own
-    uncertainty: a step along what remains would be solved from a model that no longer
+    below the rank it had when it was identified (``quality.rank.resolved``, recorded by
+    :func:`hhcctl.pipelines.identification.identify`: the directions resolved with a
+    margin, at least twice the threshold, so that a marginal direction crossing it under
+    a gain change is not a refusal) has lost a direction to its own uncertainty: a step along what remains would be solved from a model that no longer
     describes what it did. Both are refusals, not steps.
 
     Parameters
@@ -448,12 +449,12 @@ def check_resolves(tm, obs) -> None:
                            f"{obs.noise[0]:.3g}, rank rule {obs.snr_min:g}x): no step from it; "
                            "identify again", tm.path)
     ident = (tm.quality or {}).get("rank") or {}
-    want, snr = ident.get("effective_rank"), ident.get("snr_min", RANK_SNR)
+    want, snr = ident.get("resolved", ident.get("effective_rank")), ident.get("snr_min", RANK_SNR)
     if isinstance(want, int) and isinstance(snr, (int, float)) and snr > 0:
         now = obs.rank if float(snr) == obs.snr_min else tm.observability(float(snr)).rank
         if now < want:
             raise RefusedError(f"T resolves {now} of {n} control directions, below the {want} "
-                               f"it resolved when identified: its uncertainty grew past the "
+                               f"it resolved clearly when identified: its uncertainty grew past the "
                                "gain of a direction; no step from it; identify again", tm.path)
 
 
@@ -546,6 +547,20 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         constraint=constraint, form=form, max_step=max_step, min_adjust=min_adjust,
         w_F=w_F, w_gamma=w_gamma, w_dgamma=w_dgamma, thrust_compensation=comp,
         weight_T=tm.active)
+    P_ = None if tm.P is None else np.asarray(tm.P, float)
+    nv_ = None if tm.noise_var is None else np.asarray(tm.noise_var, float)
+    if get("cautious", None) and P_ is not None and nv_ is not None \
+            and P_.shape == (len(labels),) * 2 and np.all(np.isfinite(P_)) \
+            and np.all(np.isfinite(nv_)):
+        # the expected extra load norm of the step from T's own error (cov(T[i,:]) =
+        # sigma_i^2 P): the change shrinks where T is uncertain, not where it is known
+        w = np.asarray(spec.w_F, dtype=float)
+        if w.ndim == 0:
+            w = np.array([0.0 if r.endswith(".0") else float(w) for r in tm.rows])
+        # within the observable directions only: coupled to the truncated ones, it would
+        # buy a lower cost by moving where T predicts nothing
+        Pk = obs.directions[:obs.rank].T @ obs.directions[:obs.rank]
+        spec.cautious = float(np.sum(w * nv_)) * (Pk @ P_ @ Pk)
     if tm.mode == "hhc" and spec.thrust == "hold" and "Fz.0" not in tm.rows:
         # HHC harmonics leave the mean thrust alone to first order; nothing to hold
         spec.thrust = "free"
