@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hhcctl import labels
 from hhcctl.atomic_files import check_output_path
 from hhcctl.errors import InputError
 from hhcctl.input_files import is_finite_number
@@ -272,7 +273,7 @@ def _add_transient(plant, header, counts, baseline: dict, tau: float) -> np.ndar
 
     new = plant.steady_harmonics()
     chans = [c for c in header["channels"] if c["kind"] == "balance"]
-    K = max(int(k.rsplit(".", 1)[1][:-1]) for k in new if k.endswith("c"))
+    K = max(labels.parse(k).order for k in new)
     delta = np.zeros((len(chans), 2 * K + 1))
     for i, ch in enumerate(chans):
         name = ch["name"]

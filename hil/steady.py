@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from hhcctl import labels
 from hhcctl.errors import InputError, SolverError
 from hhcctl.hil.balance import Balance
 from hhcctl.hil.controls import n_applied, zero_controls
@@ -32,14 +33,13 @@ def parse_output_label(label: str) -> tuple[str, int, int]:
 
     Column ``2n - 1`` is the cosine, ``2n`` the sine coefficient.
     """
-    try:
-        sig, tail = label.rsplit(".", 1)
-        if tail == "0":
-            return sig, 0, 0
-        n, part = int(tail[:-1]), tail[-1]
-    except (ValueError, IndexError):
-        raise InputError(f"output label {label!r} is not like 'Z1.1c' or 'Fz.4s'") from None
-    if part not in "cs" or n < 1 or n > N_HARMONICS:
+    p = labels.parse_or_none(label)
+    if p is None or str(p) != label:
+        raise InputError(f"output label {label!r} is not like 'Z1.1c' or 'Fz.4s'")
+    sig, n, part = p
+    if n == 0:
+        return sig, 0, 0
+    if n > N_HARMONICS:
         raise InputError(f"output label {label!r}: harmonic must be 1..{N_HARMONICS} with c or s")
     return sig, n, 2 * n - 1 + (part == "s")
 

@@ -34,6 +34,7 @@ import numpy as np
 
 from hhcctl.errors import InputError
 from hhcctl.formats.opening import open_recording
+from hhcctl.labels import parse as parse_label
 from hhcctl.formats.recording import Recording
 from hhcctl.pipelines.harmonics import (DFT_MAX_ORDERS, check_orders, dft_matrix,
                                         revolution_coefficients, tone_leakage)
@@ -485,21 +486,6 @@ def overall_steady(steady_ok, harmonics, revolutions_used: int, *, settled: bool
 def drift_message(signal: str, n: int, drift: float, drift_z: float, unit: str) -> str:
     """What drifts, in words: ``"Fz 4/rev drifts 12.3 N (6.1 se)"``."""
     return f"{signal} {n}/rev drifts {drift:.3g} {unit} ({drift_z:.1f} se)".replace("  ", " ")
-
-
-def parse_label(label: str) -> tuple[str, int, str]:
-    """Split ``"Z1.1c"`` into ``("Z1", 1, "c")``; ``"Fz.0"`` into ``("Fz", 0, "c")``."""
-    try:
-        sig, rest = label.rsplit(".", 1)
-        if rest.endswith(("c", "s")):
-            n, part = int(rest[:-1]), rest[-1]
-        else:
-            n, part = int(rest), "c"
-        if n < 0 or (n == 0 and part == "s"):
-            raise ValueError
-        return sig, n, part
-    except ValueError:
-        raise InputError(f"bad coefficient label {label!r} (use e.g. Z1.1c, Fz.4s)") from None
 
 
 def clock_position(phase_deg: float) -> str:

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from hhcctl import labels
 from hhcctl.errors import InputError, SolverError
 from hhcctl.pipelines import defaults as _defaults
 from hhcctl.pipelines.solvers.base import QPProblem, Solution
@@ -65,14 +66,12 @@ _MAX = np.maximum.reduce
 #: the fast check accepts at half the tolerances, so that rounding differences between it
 #: and the exact test (which then reports the figures) can never turn an accept around
 _FAST_MARGIN = 0.5
-_ROW = re.compile(r"^(?P<sig>[^.]+)\.(?P<n>\d+)(?P<cs>[cs]?)$")
 
 
 def _parse_row(label: str):
-    m = _ROW.match(label)
-    if not m:
-        return label, None, ""
-    return m["sig"], int(m["n"]), m["cs"]
+    """``(signal, order, part)``; ``(label, None, "")`` for a label not of the grammar."""
+    p = labels.parse_or_none(label)
+    return (label, None, "") if p is None else p
 
 
 def amplitudes(rows: list[str], F: np.ndarray) -> dict[str, float]:

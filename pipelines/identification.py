@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hhcctl.errors import InputError, RefusedError
+from hhcctl.labels import row_labels
 from hhcctl.pipelines import defaults as _defaults
 from hhcctl.atomic_files import file_sha256
 from hhcctl.controls import control_labels, gamma_from_controls
@@ -37,15 +38,6 @@ from hhcctl.pipelines.tmatrix import TMatrix, noise_variance
 __all__ = ["identify", "identify_points", "update_tmatrix", "update_from_point", "StepUpdate", "noise_variance",
            "point_record", "row_labels", "default_signals", "check_excitation",
            "explain_unsteady", "IdentificationPoint"]
-
-
-def row_labels(signals, harmonics) -> list[str]:
-    """Load coefficient labels: per signal, per harmonic, cosine then sine (n = 0: mean)."""
-    out = []
-    for sig in signals:
-        for n in harmonics:
-            out += [f"{sig}.0"] if n == 0 else [f"{sig}.{n}c", f"{sig}.{n}s"]
-    return out
 
 
 def default_signals(mode: str) -> list[str]:

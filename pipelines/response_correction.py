@@ -17,43 +17,13 @@ fitted correction to T after each step and then the RLS update of the same step
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 
 import numpy as np
 
-from hhcctl.errors import InputError
+from hhcctl.labels import harmonic_pairs
 
 __all__ = ["PhaseGain", "fit_phase_gain", "rotate_rows", "harmonic_pairs"]
-
-_ROW = re.compile(r"^(?P<sig>[^.]+)\.(?P<n>\d+)(?P<cs>[cs]?)$")
-
-
-def harmonic_pairs(rows) -> tuple[list[tuple[int, int]], list[int]]:
-    """Indices of the (c, s) row pairs and of the mean rows.
-
-    Raises
-    ------
-    InputError
-        A harmonic row without its partner, or a label that is not ``SIG.Nc|s`` / ``SIG.0``.
-    """
-    index = {lab: i for i, lab in enumerate(rows)}
-    pairs, means = [], []
-    for lab, i in index.items():
-        m = _ROW.match(lab)
-        if not m:
-            raise InputError(f"row {lab!r} is not a load coefficient label")
-        if int(m["n"]) == 0:
-            means.append(i)
-        elif m["cs"] == "c":
-            j = index.get(f"{m['sig']}.{m['n']}s")
-            if j is None:
-                raise InputError(f"row {lab!r} has no sine partner")
-            pairs.append((i, j))
-        elif f"{m['sig']}.{m['n']}c" not in index:
-            raise InputError(f"row {lab!r} has no cosine partner")
-    return pairs, means
-
 
 def rotate_rows(X: np.ndarray, rows, phase_deg: float, gain: float) -> np.ndarray:
     """Turn every (c, s) pair along axis 0 by ``phase_deg`` and scale by ``gain``.
