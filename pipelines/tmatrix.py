@@ -314,6 +314,38 @@ class TMatrix:
         """T restricted to the populated columns, shape (m, n)."""
         return self.T[:, np.asarray(self.populated, dtype=bool)]
 
+    def standard_errors(self) -> np.ndarray | None:
+        """Standard error of each element of T, load units per deg (NaN where unknown).
+
+        The stored ``std_error``; failing that, from the covariance,
+        ``se[i, j] = sqrt(noise_var[i] * P[j, j])`` over the populated columns; None when
+        the file holds neither.
+        """
+        if self.std_error is not None:
+            return np.asarray(self.std_error, dtype=float)
+        if self.P is None or self.noise_var is None:
+            return None
+        pop = np.asarray(self.populated, dtype=bool)
+        d = np.sqrt(np.clip(np.diag(np.atleast_2d(self.P)), 0, None))
+        se = np.full(self.T.shape, np.nan)
+        if d.size == int(pop.sum()):
+            se[:, pop] = np.sqrt(np.clip(self.noise_var, 0, None))[:, None] * d
+        return se
+
+    @property
+    def row_units(self) -> dict:
+        """Unit of each row's load, ``{row: unit}`` (empty when the file names none)."""
+        units = self.units.get("rows") if isinstance(self.units, dict) else None
+        return dict(units) if isinstance(units, dict) else {}
+
+    @property
+    def gain_unit(self) -> str:
+        """The unit of T's elements: ``"N/deg"``, or ``"load unit/deg"`` for mixed rows."""
+        us = set(map(str, self.row_units.values()))
+        if not us:
+            return "N/deg"
+        return f"{us.pop()}/deg" if len(us) == 1 else "load unit/deg"
+
     def to_json(self) -> dict:
         """The document written to a T file (docs/tmatrix.md)."""
         return {

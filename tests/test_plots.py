@@ -14,7 +14,7 @@ from pathlib import Path
 from hhcctl.cli import cli
 from hhcctl.errors import FormatError, InputError
 from hhcctl.pipelines.analysis import analyze
-from hhcctl.reporting.plot_data import draw, draw_all, read_tmatrix_doc
+from hhcctl.reporting.plot_data import draw, draw_all
 from hhcctl.reporting.plots import plot_clock, plot_harmonics, plot_progression, plot_tmatrix, rotating_imbalance
 from hhcctl.reporting.workfolder import read_workfolder
 
@@ -177,26 +177,32 @@ def test_tmatrix_project_schema_drops_unpopulated_columns(tmp_path, wf):
     np.testing.assert_allclose(res.std_err, truth["se"][:, :4])
 
 
-def test_tmatrix_bare_schema_and_covariance(tmp_path):
-    T = [[1.0, -2.0], [3.0, 4.0], [0.5, 0.25]]
+def test_tmatrix_standard_errors_stored_or_from_covariance(tmp_path):
+    from hhcctl.pipelines.tmatrix import TMatrix
+    T = np.array([[1.0, -2.0], [3.0, 4.0], [0.5, 0.25]])
+    se = np.array([[0.1, 0.2], [0.3, 0.4], [0.05, 0.05]])
+    kw = dict(mode="tracking", rows=["Z1.1c", "Z1.1s", "Z2.1c"], columns=["dtheta_01", "dtheta_02"],
+              populated=[True, True], T=T)
     p = tmp_path / "t.json"
-    p.write_text(json.dumps({"rows": ["a", "b", "c"], "columns": ["u", "v"], "T": T,
-                             "std_err": [[0.1, 0.2], [0.3, 0.4], [0.05, 0.05]]}))
+    TMatrix(**kw, std_error=se, units={"rows": {r: "N" for r in kw["rows"]}}).write(p)
     res = draw("tmatrix", [p], tmp_path / "t.svg")
     np.testing.assert_allclose(res.T, T)
     np.testing.assert_allclose(res.std_err[1], [0.3, 0.4])
     assert ET.parse(res.paths[0]).getroot().tag.endswith("svg")
     # without standard errors: only the T panel
-    p.write_text(json.dumps({"rows": ["a", "b", "c"], "columns": ["u", "v"], "T": T}))
+    TMatrix(**kw).write(p)
     assert draw("tmatrix", [p], tmp_path / "t.png").std_err is None
     # standard errors from the covariance of a project T file
-    from hhcctl.pipelines.tmatrix import TMatrix
     tm = TMatrix(mode="tracking", rows=["Z1.1c", "Z1.1s"], columns=["dtheta_01", "dtheta_02"],
                  populated=[True, True], T=np.array([[1.0, 2.0], [3.0, 4.0]]),
                  P=np.array([[4.0, 0.5], [0.5, 9.0]]), noise_var=np.array([1.0, 0.25]))
     tm.write(tmp_path / "tc.json")
-    d = read_tmatrix_doc(tmp_path / "tc.json")
-    np.testing.assert_allclose(d["std_err"], [[2.0, 3.0], [1.0, 1.5]])
+    np.testing.assert_allclose(TMatrix.read(tmp_path / "tc.json").standard_errors(),
+                               [[2.0, 3.0], [1.0, 1.5]])
+    # a document that is not a project T file is refused, not drawn
+    p.write_text(json.dumps({"rows": ["a"], "columns": ["u"], "T": [[1.0]]}))
+    with pytest.raises(InputError, match="not a T-matrix file"):
+        draw("tmatrix", [p], tmp_path / "t.png")
 
 
 def test_tmatrix_plot_shape_errors(tmp_path):

@@ -12,13 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl.input_files import load_json
 from hhcctl.errors import FormatError, InputError
-from hhcctl.pipelines.tmatrix import amplitude_noise_floor
+from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import HarmonicSet, load_harmonics, z_signals
 from hhcctl.reporting.workfolder import PHASES, WorkFolder, is_workfolder, read_workfolder
 
-__all__ = ["draw", "draw_all", "plot_data", "read_tmatrix_doc", "predicted_mean", "predicted_amps",
+__all__ = ["draw", "draw_all", "plot_data", "predicted_mean", "predicted_amps",
            "signal_noise_floor", "KIND_NAMES", "NOT_IN_MODE", "ALL_FILES"]
 
 KIND_NAMES = ("imbalance", "progression", "harmonics", "tmatrix", "clock", "controls")
@@ -92,74 +91,6 @@ def _parse_phases(text, n: int) -> list[str]:
     if len(out) != n:
         raise InputError(f"--phases lists {len(out)} phases for {n} data points")
     return out
-
-
-def read_tmatrix_doc(path) -> dict:
-    """Rows, columns, T, standard errors and quality from a T file, read defensively.
-
-    Accepts the project's T files (docs/tmatrix.md: ``format: hhcctl-tmatrix``, checked by
-    :class:`hhcctl.pipelines.tmatrix.TMatrix`) and bare documents ``{"rows", "columns",
-    "T", "std_err" | "std_error"}``. Standard errors come from ``std_error`` or, failing
-    that, from the covariance (``se[i, j] = sqrt(noise_var[i] * P[j, j])`` over the
-    populated columns).
-
-    Returns
-    -------
-    dict
-        ``rows, columns, T (ndarray), std_err (ndarray or None), populated (list of bool),
-        quality (dict), mode (str or None), unit (str)``.
-
-    Raises
-    ------
-    InputError, FormatError
-        Missing file, not JSON, no T or a T of the wrong shape.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError("no such file" if not p.exists() else "not a T-matrix file", str(p))
-    doc, _ = load_json(p, error=FormatError)
-    if not isinstance(doc, dict):
-        raise FormatError("not a T-matrix file (not a JSON object)", str(p), "schema")
-    if doc.get("T") is None:
-        raise FormatError("not a T-matrix file (no T)", str(p), "schema")
-    if doc.get("format") == "hhcctl-tmatrix":
-        from hhcctl.pipelines.tmatrix import TMatrix
-
-        tm = TMatrix.from_json(doc, str(p))
-        T, se, pop = tm.T, tm.std_error, list(tm.populated)
-        rows, cols, quality, mode = tm.rows, tm.columns, tm.quality, tm.mode
-        if se is None and tm.P is not None and tm.noise_var is not None:
-            d = np.sqrt(np.clip(np.diag(np.atleast_2d(tm.P)), 0, None))
-            se = np.full(T.shape, np.nan)
-            if d.size == int(np.sum(pop)):
-                se[:, np.asarray(pop, bool)] = np.sqrt(np.clip(tm.noise_var, 0, None))[:, None] * d
-        units = tm.units.get("rows") if isinstance(tm.units, dict) else None
-    else:
-        try:
-            T = np.array([[np.nan if v is None else float(v) for v in row] for row in doc["T"]],
-                         dtype=float)
-            rows = [str(r) for r in doc.get("rows") or [f"row {i + 1}" for i in range(T.shape[0])]]
-            cols = [str(c) for c in doc.get("columns") or [f"col {j + 1}" for j in range(T.shape[1])]]
-            raw_se = doc.get("std_err", doc.get("std_error"))
-            se = None if raw_se is None else np.array(
-                [[np.nan if v is None else float(v) for v in row] for row in raw_se], dtype=float)
-        except (TypeError, ValueError, IndexError) as exc:
-            raise FormatError(f"T is not a numeric matrix ({exc})", str(p), "schema") from None
-        if T.ndim != 2 or T.shape != (len(rows), len(cols)):
-            raise FormatError(f"T is {T.shape}, not rows x columns ({len(rows)} x {len(cols)})",
-                              str(p), "schema")
-        if se is not None and se.shape != T.shape:
-            raise FormatError(f"std_err is {se.shape}, T is {T.shape}", str(p), "schema")
-        pop = doc.get("populated") or list(np.isfinite(T).any(axis=0))
-        quality, mode, units = doc.get("quality") or {}, doc.get("mode"), None
-    unit = "N/deg"
-    if isinstance(units, dict) and units:
-        us = {str(u) for u in units.values()}
-        unit = f"{us.pop()}/deg" if len(us) == 1 else "load unit/deg"
-    return {"rows": list(rows), "columns": list(cols), "T": T, "std_err": se,
-            "populated": [bool(x) for x in pop], "quality": dict(quality), "mode": mode,
-            "row_units": dict(units) if isinstance(units, dict) else {},
-            "unit": unit, "path": str(p)}
 
 
 # ------------------------------------------------------------------------------------
@@ -274,7 +205,7 @@ def _progression(inputs, wf, harmonic, signals, hub, phases):
     floor = signal_noise_floor(wf.quality if wf is not None else {}, sigs, harmonic)
     if wf is not None and not floor and wf.tmatrix and Path(wf.tmatrix).is_file():
         try:
-            floor = signal_noise_floor(read_tmatrix_doc(wf.tmatrix)["quality"], sigs, harmonic)
+            floor = signal_noise_floor(TMatrix.read(wf.tmatrix).quality, sigs, harmonic)
         except (InputError, FormatError):
             floor = {}
     base_i = next((i for i, p in enumerate(phase) if p == "baseline"), 0)
@@ -377,9 +308,9 @@ def _tmatrix(inputs, wf, harmonic, signals, hub, phases):
         if len(inputs) != 1:
             raise InputError(f"the T-matrix plot takes one T file, got {len(inputs)} inputs")
         path = inputs[0]
-    d = read_tmatrix_doc(path)
-    return dict(rows=d["rows"], columns=d["columns"], T=d["T"], std_err=d["std_err"],
-                populated=d["populated"], unit=d["unit"])
+    tm = TMatrix.read(path)
+    return dict(rows=list(tm.rows), columns=list(tm.columns), T=tm.T, std_err=tm.standard_errors(),
+                populated=list(tm.populated), unit=tm.gain_unit)
 
 
 def _clock(inputs, wf, harmonic, signals, hub, phases):

@@ -26,7 +26,7 @@ import numpy as np
 from hhcctl.atomic_files import write_bytes_atomic
 from hhcctl.controls import control_labels, describe_limit, gamma_from_controls
 from hhcctl.errors import InputError
-from hhcctl.pipelines.tmatrix import amplitude_noise_floor
+from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import z_signals
 from hhcctl.reporting.workfolder import WorkFolder, read_workfolder
 
@@ -646,16 +646,14 @@ def _ident_html(wf: WorkFolder) -> str:
     tpath = wf.tmatrix
     row_units: dict = {}
     if tpath and Path(tpath).is_file():
-        from hhcctl.reporting.plot_data import read_tmatrix_doc
-
         try:
-            d = read_tmatrix_doc(tpath)
-            q = {**d["quality"], **q}
-            row_units = d.get("row_units") or {}
-            n_pop = sum(d["populated"])
-            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(d['rows'])} loads "
-                       f"(rows) by {len(d['columns'])} controls (columns), "
-                       + (f"all {n_pop} identified" if n_pop == len(d["columns"]) else
+            tm = TMatrix.read(tpath)
+            q = {**tm.quality, **q}
+            row_units = tm.row_units
+            n_pop = sum(tm.populated)
+            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(tm.rows)} loads "
+                       f"(rows) by {len(tm.columns)} controls (columns), "
+                       + (f"all {n_pop} identified" if n_pop == len(tm.columns) else
                           f"{n_pop} of them identified")
                        + f"; {len(wf.idents)} identification points.</p>")
         except InputError as exc:
