@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl import labels
 from hhcctl.atomic_files import check_output_path
 from hhcctl.errors import InputError
 from hhcctl.input_files import is_finite_number
+from hhcctl.labels import parse as parse_label
 from hhcctl.hil.controls import HHC_ORDERS
 
 __all__ = ["SimulationResult", "ScheduleSimulation", "simulate", "simulate_schedule", "point_path",
@@ -273,7 +273,7 @@ def _add_transient(plant, header, counts, baseline: dict, tau: float) -> np.ndar
 
     new = plant.steady_harmonics()
     chans = [c for c in header["channels"] if c["kind"] == "balance"]
-    K = max(labels.parse(k).order for k in new)
+    K = max(parse_label(k).order for k in new)
     delta = np.zeros((len(chans), 2 * K + 1))
     for i, ch in enumerate(chans):
         name = ch["name"]

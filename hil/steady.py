@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from hhcctl import labels
+from hhcctl.labels import parse_or_none
 from hhcctl.errors import InputError, SolverError
 from hhcctl.hil.balance import Balance
 from hhcctl.hil.controls import n_applied, zero_controls
@@ -33,7 +33,7 @@ def parse_output_label(label: str) -> tuple[str, int, int]:
 
     Column ``2n - 1`` is the cosine, ``2n`` the sine coefficient.
     """
-    p = labels.parse_or_none(label)
+    p = parse_or_none(label)
     if p is None or str(p) != label:
         raise InputError(f"output label {label!r} is not like 'Z1.1c' or 'Fz.4s'")
     sig, n, part = p

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from hhcctl import labels
+from hhcctl.labels import parse_or_none
 from hhcctl.errors import InputError, SolverError
 from hhcctl.pipelines import defaults as _defaults
 from hhcctl.pipelines.solvers.base import QPProblem, Solution
@@ -70,7 +70,7 @@ _FAST_MARGIN = 0.5
 
 def _parse_row(label: str):
     """``(signal, order, part)``; ``(label, None, "")`` for a label not of the grammar."""
-    p = labels.parse_or_none(label)
+    p = parse_or_none(label)
     return (label, None, "") if p is None else p
 
 

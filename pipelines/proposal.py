@@ -38,11 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl import labels
 from hhcctl.atomic_files import file_sha256, write_json_atomic
 from hhcctl.controls import (CONSTRAINTS, MODES, ControlLimits, control_labels,
                              controls_fragment, gamma_from_controls)
 from hhcctl.errors import FormatError, InputError, RefusedError
+from hhcctl.labels import is_mean
 
 __all__ = ["Proposal", "FORMAT", "VERSION", "canonical_sha256", "canonical_tag", "signing_key",
            "propose", "propose_next", "check_resolves"]
@@ -557,7 +557,7 @@ def propose(tmatrix, recording, limit: float, *, thrust: str | None = None,
         # sigma_i^2 P): the change shrinks where T is uncertain, not where it is known
         w = np.asarray(spec.w_F, dtype=float)
         if w.ndim == 0:
-            w = np.array([0.0 if labels.is_mean(r) else float(w) for r in tm.rows])
+            w = np.array([0.0 if is_mean(r) else float(w) for r in tm.rows])
         # within the observable directions only: coupled to the truncated ones, it would
         # buy a lower cost by moving where T predicts nothing
         Pk = obs.directions[:obs.rank].T @ obs.directions[:obs.rank]

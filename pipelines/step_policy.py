@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from hhcctl import labels
+from hhcctl.labels import is_mean
 from hhcctl.pipelines.tmatrix import noise_variance
 
 __all__ = ["PolicySettings", "PolicyState", "Decision", "NextStep", "StepPolicy", "judge",
@@ -141,7 +141,7 @@ class Decision:
 def _weights(rows, w_F):
     w = np.asarray(w_F, dtype=float)
     if w.ndim == 0:
-        w = np.array([0.0 if labels.is_mean(r) else float(w) for r in rows])
+        w = np.array([0.0 if is_mean(r) else float(w) for r in rows])
     return w
 
 

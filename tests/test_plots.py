@@ -276,7 +276,7 @@ def test_cli_plot_ok_and_bad_inputs(tmp_path, wf):
     t = tmp_path / "noT.json"
     t.write_text(json.dumps({"rows": ["a"], "columns": ["u"]}))
     code, out = run(["plot", "tmatrix", str(t), "-o", str(tmp_path / "t.png")])
-    assert_one_line_error(code, out, "no T", str(t))
+    assert_one_line_error(code, out, "not a T-matrix file", str(t))
     code, out = run(["plot", "tmatrix", str(root / "T.json"), "-o", str(tmp_path / "t.jpg")])
     assert_one_line_error(code, out, ".jpg")
     code, out = run(["plot", "imbalance", str(root), "--signals", "Q7", "-o", str(tmp_path / "i.png")])

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl import __version__, labels
+from hhcctl import __version__
+from hhcctl.labels import is_mean
 from hhcctl.atomic_files import write_json_atomic
 from hhcctl.controls import gamma_from_controls
 from hhcctl.errors import FormatError, HhcctlError, InputError, RefusedError
@@ -1435,7 +1436,7 @@ def _floor_z(tpath: Path, recording: Path) -> float:
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = TMatrix.read(tpath)
-    rows = [r for r in tm.rows if not labels.is_mean(r)]
+    rows = [r for r in tm.rows if not is_mean(r)]
     if tm.noise_var is None or not rows:
         return float("inf")
     idx = [tm.rows.index(r) for r in rows]
