@@ -244,6 +244,25 @@ def _loop_args(udp, key, wd, live="0"):
             "--no-update-t", "--workdir", str(wd), "--seed", "3", "--live", live]
 
 
+#: node_modules holding @mcap/core and lz4js (``npm install @mcap/core lz4js``); the
+#: TypeScript reader's check runs only where it is given (HHCCTL_MCAP_CORE_NODE_PATH).
+MCAP_CORE = os.environ.get("HHCCTL_MCAP_CORE_NODE_PATH")
+
+
+def _mcap_core(path) -> dict | None:
+    """What @mcap/core (as Foxglove reads MCAP) finds in ``path``, CRCs checked; None
+    where node or the package is not there."""
+    import shutil
+
+    if not MCAP_CORE or shutil.which("node") is None:
+        return None
+    script = Path(__file__).parent / "mcap_core_check.mjs"
+    res = subprocess.run(["node", str(script), str(path)], capture_output=True, text=True,
+                         env={**os.environ, "NODE_PATH": MCAP_CORE}, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
 def _mcap_messages(path) -> list[tuple[str, int, bytes]]:
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -314,6 +333,9 @@ def test_loop_live_topics_match_the_journal_and_run_mcap_holds_the_run(rig_plain
     assert n["/recording/revolution"] == n["/recording/harmonics"] == n_revs
     logs = sorted(t for tp, t, _ in msgs if tp == "/loop/log")
     assert logs == sorted(T.log_time_of(e) for e in entries)
+    ts = _mcap_core(wd / "run.mcap")
+    if ts is not None:  # the TypeScript reader Foxglove uses agrees
+        assert ts["complete"] and ts["topics"] == dict(n)
 
     # convert of the work folder writes the same messages after the fact
     res = subprocess.run(HHCCTL + ["convert", str(wd), "-o", str(tmp_path / "again.mcap"),
@@ -352,6 +374,9 @@ def test_a_sigkilled_loop_leaves_run_mcap_readable_to_its_last_chunk(rig_plain, 
         except Exception as exc:  # the torn end: whatever was being written at the kill
             assert "Footer" not in type(exc).__name__
     assert got, "nothing readable"
+    ts = _mcap_core(wd / "run.mcap")
+    if ts is not None:
+        assert not ts["complete"] and ts["messages"] == len(got)
     # every chunk read passed its CRC; what it holds is a prefix of the run's timeline
     timeline = LoopTimeline(wd)
     expected = [m for e in entries for m in timeline.messages(e)]

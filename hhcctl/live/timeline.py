@@ -315,6 +315,8 @@ class McapSink:
         from mcap.writer import Writer
 
         try:
+            # the rig's first revolutions may come before the loop made its work folder
+            os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
             self._f = open(self.path, "wb")
         except OSError as exc:
             raise InputError(f"cannot write the run timeline: {exc.strerror or exc}",
