@@ -410,3 +410,54 @@ def test_convert_refuses_a_folder_that_is_not_a_work_folder(tmp_path):
     assert "Traceback" not in res.stderr
     with pytest.raises(Exception, match="not a loop work folder"):
         convert_workfolder(tmp_path, tmp_path / "x.mcap")
+
+
+def test_a_full_queue_drops_its_oldest_events_and_counts_them():
+    from hhcctl.live.publisher import Publisher
+    from hhcctl.live.topics import LOOP_LOG, Message
+
+    gate = threading.Event()
+    written = []
+
+    class SlowSink:
+        def write(self, msg):
+            gate.wait(30)  # a sink that cannot keep up
+            written.append(msg.data)
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    pub = Publisher([SlowSink()], limits={"rig": 8})
+    pub.submit("rig", lambda: [Message(LOOP_LOG, 0, b"first")])
+    while pub.stats()["queued"]:  # the worker took the first one and is stuck in the sink
+        time.sleep(0.01)
+    for i in range(20):
+        pub.submit("rig", lambda i=i: [Message(LOOP_LOG, i, b"%d" % i)])
+    # every submit returned while the sink was still stuck (the gate is not open yet)
+    assert not gate.is_set()
+    assert pub.stats()["dropped"]["rig"] == 12 and pub.stats()["queued"] == 8
+    gate.set()
+    assert pub.wait_idle(30)
+    pub.close()
+    assert written == [b"first"] + [b"%d" % i for i in range(12, 20)]  # the newest 8 kept
+
+
+def test_an_observer_that_raises_never_stops_the_rig_or_the_journal(tmp_path):
+    from hhcctl.hil.server import make_rig
+    from hhcctl.journal import Journal
+
+    rig = make_rig(SCENARIO, b"k" * 32, seed=1)
+
+    def bad(rig_, revs):
+        raise RuntimeError("view broke")
+
+    rig.on_revolution = bad
+    rig.step(3)
+    assert rig.revolutions == 3 and rig.observer_faults == 3
+    j = Journal(tmp_path / "j.jsonl", listener=lambda e: 1 / 0)
+    j.append("start", x=1)
+    j.append("stop")
+    assert j.listener_faults == 2 and len(read_journal(tmp_path / "j.jsonl").entries) == 2
