@@ -126,6 +126,9 @@ def format_tmatrix(tm) -> str:
         lines.append(f"outliers ({how}): " + ", ".join(q["outliers"]))
     for e in q.get("excluded", []):
         lines.append(f"left out: {e['path']}: {e['reason']}")
+    if any("steady" in str(e.get("reason", "")) for e in q.get("excluded", [])):
+        lines.append("  advice: record the left-out points again, or longer (--revs 64: the "
+                     "drift test judges a longer window better); T is identified from the rest")
     for path, n in q.get("settling", {}).items():
         lines.append(f"settling: first {n} revolutions of {path} left out")
     return "\n".join(lines)
