@@ -130,7 +130,7 @@ def test_run_and_phase_come_from_the_work_folder(tmp_path):
     wd = tmp_path / "wd"
     (wd / "recordings").mkdir(parents=True)
     names = {"baseline.tdx": ("baseline", 0), "ident-01.tdx": ("ident", 1),
-             "step-01.tdx": ("step", 1)}
+             "step-01.tdx": ("step", 1), "step-01-retry2.tdx": ("step", 1)}
     (wd / "run.json").write_text(json.dumps({"run_id": "run-42", "mode": "tracking"}))
     j = Journal(wd / "journal.jsonl")
     for name, (phase, k) in names.items():

@@ -314,12 +314,21 @@ def loop_roles(files) -> dict:
         except (HhcctlError, OSError):
             continue
         run = wf.run.get("run_id")
-        named = {os.path.realpath(p.recording): p for p in wf.points if p.recording}
+        # Every recording event, not only the points the report keeps: a retried or
+        # reverted point's earlier recordings belong to the run and phase too.
+        named = {}
+        for ev in wf.events:
+            if ev.get("event") == "recording" and ev.get("path"):
+                try:
+                    k = int(ev.get("index"))
+                except (TypeError, ValueError):
+                    k = None
+                named[os.path.realpath(wd / str(ev["path"]))] = (str(ev.get("phase", "")) or None, k)
         for f in members:
-            p = named.get(os.path.realpath(f))
-            if p is not None:
-                roles[f] = {"run": None if run is None else str(run), "phase": p.phase,
-                            "phase_index": int(p.index)}
+            role = named.get(os.path.realpath(f))
+            if role is not None:
+                roles[f] = {"run": None if run is None else str(run), "phase": role[0],
+                            "phase_index": role[1]}
     return roles
 
 
