@@ -220,3 +220,35 @@ def test_the_state_names_its_own_hashes(source, tmp_path):
         doc = json.loads(raw)
         assert doc["data_bytes"] == _data_end(path.read_bytes())
         assert tb.verify_file(path, kind)["rows"] == pq.ParquetFile(path).metadata.num_rows
+
+
+def test_a_second_signal_while_the_cluster_closes_exits_130(source, tmp_path, monkeypatch):
+    """The first SIGINT stops the run and publishes it; a second one while the embedded
+    cluster is closing (which can take seconds) is still the campaign's stop, exit 130,
+    not Python's KeyboardInterrupt."""
+    import contextlib
+
+    import hhcctl.campaign.engine as engine
+
+    real = engine._connected
+
+    @contextlib.contextmanager
+    def closing_slowly(scheduler, workers):
+        with real(scheduler, workers) as got:
+            try:
+                yield got
+            finally:
+                os.kill(os.getpid(), signal.SIGINT)  # arrives as the close begins
+
+    monkeypatch.setattr(engine, "_connected", closing_slowly)
+    out = tmp_path / "c.parquet"
+
+    def once(p):
+        if p.done == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(Interrupted, match="second SIGINT") as exc:
+        run_campaign(source[1], out, OPTIONS, workers=1, on_progress=once, checkpoint_s=None)
+    assert exc.value.exit_code == 130
+    t = tb.open_campaign(out)  # the first stop's table is there, whole
+    assert not t.complete and t.state["recordings"] >= 2

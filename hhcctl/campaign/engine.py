@@ -384,9 +384,11 @@ def _connected(scheduler: str | None, workers: int | None):
     try:
         yield client, n
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        try:
+            client.close()
+        finally:
+            if cluster is not None:
+                cluster.close()
 
 
 @contextlib.contextmanager
@@ -481,9 +483,9 @@ def run_campaign(paths, output, options: CampaignOptions | None = None, *,
             return _run_locked(files, output, options, scheduler, workers, resume,
                                on_progress, row_group_rows, checkpoint_s)
         except _Abort as exc:
-            raise Interrupted(f"stopped at once by a second {exc.args[0]}; the table holds "
-                              "what its last checkpoint held; run the same command with "
-                              "--resume to finish", str(output)) from None
+            raise Interrupted(f"stopped at once by a second {exc.args[0]}; the table is the "
+                              "one published last (a checkpoint, or the first stop's); run "
+                              "the same command with --resume to finish", str(output)) from None
 
 
 def _run_locked(files, output, options, scheduler, workers, resume, on_progress,
@@ -491,11 +493,14 @@ def _run_locked(files, output, options, scheduler, workers, resume, on_progress,
     """:func:`run_campaign` once the output pair is locked."""
     old = _open_previous(output, options) if resume else None
     t0 = time.perf_counter()
-    with _quiet_dask(), _connected(scheduler, workers) as (client, n_workers):
+    state = _Run(total=len(files), t0=t0, on_progress=on_progress)
+    # The stop handlers span the cluster's start and close too: a signal while it starts
+    # stops the run at its first wait; a second one while it closes stops at once (exit
+    # 130), never Python's KeyboardInterrupt.
+    with _quiet_dask(), _graceful_stop(state), _connected(scheduler, workers) as (client, n_workers):
         address = client.scheduler.address
-        state = _Run(total=len(files), t0=t0, on_progress=on_progress)
         with _table.CampaignWriter(output, options.to_json(), row_group_rows=row_group_rows,
-                                   checkpoint_s=checkpoint_s) as writer, _graceful_stop(state):
+                                   checkpoint_s=checkpoint_s) as writer:
             known = old.analysed_sha256() if old is not None else frozenset()
             new = _ordered_outcomes(client, files, options, known, n_workers, state)
             merge = _Merge(old.iter_recordings() if old else iter(()), state)
