@@ -15,7 +15,6 @@ revolution) are held whole.
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timedelta, timezone
@@ -28,7 +27,7 @@ from hhcctl.atomic_files import file_sha256
 from hhcctl.errors import InputError
 from hhcctl.formats.daq.azimuth import AzimuthMap
 from hhcctl.formats.daq.channel_map import ChannelSpec, ImportMap, read_map
-from hhcctl.formats.daq.resample import band_limit, read_window, resample_window
+from hhcctl.formats.daq.resample import band_limit, resample_channel
 from hhcctl.formats.daq.tacho import (DEFAULT_ROTOR_BAND_HZ, RotorBand, check_noise_floor,
                                       check_rotor_tacho, clean_pulses, detect_pulses,
                                       hysteresis, tacho_levels)
@@ -42,8 +41,6 @@ DEFAULT_ROTOR = {"blades": 4, "radius_m": 2.0, "speed_tolerance": 0.01}
 #: Counts a channel's recorded range maps to (the rest of int16 is headroom for the
 #: anti-alias filter's ripple on steps).
 _COUNTS_SPAN = 30000
-#: Worker threads for the per-channel filter and interpolation.
-_WORKERS = max(1, min(2, os.cpu_count() or 1))
 
 
 @dataclass
@@ -552,26 +549,16 @@ def _write(out_path, header, src, az: _Azimuth, chans, specs, bls, scaling: _Sca
     revs = az.revs
     overrange = 0
 
-    def channel_counts(i, window, tq, counts):
-        v, over = resample_window(window, tq, bls[i], specs[i].full_scale)
-        counts[:, :, i] = _to_counts(v, specs[i], scaling.offset[i], scaling.scale[i],
-                                     over).reshape(counts.shape[:2])
-
-    # The file is read in this thread only (readers and their cache are not shared across
-    # threads); the filter and interpolation of each channel run in workers, since
-    # pocketfft and np.interp release the GIL: on two cores the import's largest cost
-    # beyond the read is halved.
-    with TdxWriter(out_path, header) as w, \
-            ThreadPoolExecutor(max_workers=_WORKERS, thread_name_prefix="hhcctl-resample") as pool:
+    with TdxWriter(out_path, header) as w:
         for r0 in range(0, len(revs), n_chunk):
             sl = slice(r0, r0 + n_chunk)
             k = revs.k[sl]
             tq = az.amap.sample_times(k, S).ravel()
             counts = np.empty((len(k), S, len(chans)), np.int16)
-            jobs = [pool.submit(channel_counts, i, read_window(src, c, tq, bls[i]), tq, counts)
-                    for i, c in enumerate(chans)]
-            for job in jobs:
-                job.result()
+            for i, (c, sp, bl) in enumerate(zip(chans, specs, bls)):
+                v, over = resample_channel(src, c, tq, bl, sp.full_scale)
+                counts[:, :, i] = _to_counts(v, sp, scaling.offset[i], scaling.scale[i],
+                                             over).reshape(len(k), S)
             overrange += int(((counts == 32767) | (counts == -32768)).any(axis=(1, 2)).sum())
             w.write(counts, rev_index=(k - revs.k[0]).astype(np.int64),
                     t_pulse_ns=np.rint((revs.t_start[sl] - t_ref) * 1e9).astype(np.int64),

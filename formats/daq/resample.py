@@ -29,8 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BandLimit", "band_limit", "resample_channel", "Window", "read_window",
-           "resample_window"]
+__all__ = ["BandLimit", "band_limit", "resample_channel"]
 
 #: Stop-band attenuation of the anti-alias filter, dB.
 STOPBAND_DB = 80.0
@@ -107,90 +106,6 @@ def band_limit(source_rate_hz: float, samples_per_rev: int, f_min_hz: float,
     return BandLimit(fs, taps, fp, max(0, min(top, S // 2 - 1)), below)
 
 
-@dataclass
-class Window:
-    """The source samples one chunk of output needs: read by :func:`read_window` (file
-    access, in one thread), turned into output by :func:`resample_window` (numpy and
-    scipy only, safe to run in a worker thread).
-
-    Attributes
-    ----------
-    x : ndarray
-        Samples ``[a, b)`` of the channel (the chunk plus half the filter either side).
-    ts : ndarray
-        Times of samples ``[i_lo, i_hi)``, s.
-    a, b, i_lo, i_hi : int
-        Sample indices.
-    """
-
-    x: np.ndarray
-    ts: np.ndarray
-    a: int
-    b: int
-    i_lo: int
-    i_hi: int
-
-
-def read_window(source, ch, t_query: np.ndarray, bl: BandLimit) -> Window:
-    """Read the samples of ``ch`` that the increasing times ``t_query`` need.
-
-    Raises
-    ------
-    InputError
-        A NaN sample.
-    """
-    tb = ch.timebase
-    n = source.timebases[tb].n
-    i_lo = int(max(source.index_at(tb, t_query[0]), 0))
-    i_hi = int(min(source.index_at(tb, t_query[-1]) + 2, n))
-    h = bl.half
-    a, b = max(i_lo - h, 0), min(i_hi + h, n)
-    x = source.values(ch, a, b)
-    if np.isnan(x).any():
-        bad = int(np.flatnonzero(np.isnan(x))[0]) + a
-        from hhcctl.errors import InputError
-        raise InputError(f"channel {ch.name} has a NaN sample at index {bad}", source.path)
-    return Window(x=x, ts=source.times(tb, i_lo, i_hi), a=a, b=b, i_lo=i_lo, i_hi=i_hi)
-
-
-def resample_window(w: Window, t_query: np.ndarray, bl: BandLimit,
-                    full_scale: tuple[float, float] | None = None
-                    ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Band-limit and interpolate a :class:`Window` at ``t_query``; see
-    :func:`resample_channel` for the returns."""
-    x, a, b, i_lo, i_hi, ts = w.x, w.a, w.b, w.i_lo, w.i_hi, w.ts
-    h = bl.half
-    over_src = None
-    if full_scale is not None:
-        over_src = (x <= full_scale[0]) | (x >= full_scale[1])
-    if h:
-        from scipy.signal import oaconvolve
-        pad = (h - (i_lo - a), h - (b - i_hi))  # non-zero only at the ends of the file
-        xp = np.pad(x, pad, mode="edge") if any(pad) else x
-        # float32 halves the FFT work; its 6e-8 relative error is far below the int16
-        # counts' resolution (1/60000 of the channel's range)
-        y = oaconvolve(xp.astype(np.float32), bl.taps.astype(np.float32), mode="valid")
-        y = y.astype(np.float64)
-        if over_src is not None and over_src.any():
-            op = np.pad(over_src.astype(np.float64), pad, mode="edge")
-            over_src = np.convolve(op, np.ones(2 * h + 1), mode="valid") > 0.5
-        elif over_src is not None:
-            over_src = over_src[i_lo - a:i_hi - a]
-    else:
-        y = x[i_lo - a:i_hi - a]
-        if over_src is not None:
-            over_src = over_src[i_lo - a:i_hi - a]
-    vals = np.interp(t_query, ts, y)
-    over = None
-    if over_src is not None:
-        if over_src.any():
-            idx = np.clip(np.searchsorted(ts, t_query, side="right") - 1, 0, len(ts) - 1)
-            over = over_src[idx] | over_src[np.minimum(idx + 1, len(ts) - 1)]
-        else:
-            over = np.zeros(t_query.shape, bool)
-    return vals, over
-
-
 def resample_channel(source, ch, t_query: np.ndarray, bl: BandLimit,
                      full_scale: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Values of ``ch`` at the increasing times ``t_query`` (s), band-limited.
@@ -216,4 +131,44 @@ def resample_channel(source, ch, t_query: np.ndarray, bl: BandLimit,
         Where an over-range source sample contributes to the output (None without a full
         scale).
     """
-    return resample_window(read_window(source, ch, t_query, bl), t_query, bl, full_scale)
+    tb = ch.timebase
+    n = source.timebases[tb].n
+    i_lo = int(max(source.index_at(tb, t_query[0]), 0))
+    i_hi = int(min(source.index_at(tb, t_query[-1]) + 2, n))
+    h = bl.half
+    a, b = max(i_lo - h, 0), min(i_hi + h, n)
+    x = source.values(ch, a, b)
+    if np.isnan(x).any():
+        bad = int(np.flatnonzero(np.isnan(x))[0]) + a
+        from hhcctl.errors import InputError
+        raise InputError(f"channel {ch.name} has a NaN sample at index {bad}", source.path)
+    over_src = None
+    if full_scale is not None:
+        over_src = (x <= full_scale[0]) | (x >= full_scale[1])
+    if h:
+        from scipy.signal import oaconvolve
+        pad = (h - (i_lo - a), h - (b - i_hi))  # non-zero only at the ends of the file
+        xp = np.pad(x, pad, mode="edge") if any(pad) else x
+        # float32 halves the FFT work; its 6e-8 relative error is far below the int16
+        # counts' resolution (1/60000 of the channel's range)
+        y = oaconvolve(xp.astype(np.float32), bl.taps.astype(np.float32), mode="valid")
+        y = y.astype(np.float64)
+        if over_src is not None and over_src.any():
+            op = np.pad(over_src.astype(np.float64), pad, mode="edge")
+            over_src = np.convolve(op, np.ones(2 * h + 1), mode="valid") > 0.5
+        elif over_src is not None:
+            over_src = over_src[i_lo - a:i_hi - a]
+    else:
+        y = x[i_lo - a:i_hi - a]
+        if over_src is not None:
+            over_src = over_src[i_lo - a:i_hi - a]
+    ts = source.times(tb, i_lo, i_hi)
+    vals = np.interp(t_query, ts, y)
+    over = None
+    if over_src is not None:
+        if over_src.any():
+            idx = np.clip(np.searchsorted(ts, t_query, side="right") - 1, 0, len(ts) - 1)
+            over = over_src[idx] | over_src[np.minimum(idx + 1, len(ts) - 1)]
+        else:
+            over = np.zeros(t_query.shape, bool)
+    return vals, over
