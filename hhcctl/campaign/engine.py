@@ -314,12 +314,21 @@ def loop_roles(files) -> dict:
         except (HhcctlError, OSError):
             continue
         run = wf.run.get("run_id")
-        named = {os.path.realpath(p.recording): p for p in wf.points if p.recording}
+        # Every recording event, not only the points the report keeps: a retried or
+        # reverted point's earlier recordings belong to the run and phase too.
+        named = {}
+        for ev in wf.events:
+            if ev.get("event") == "recording" and ev.get("path"):
+                try:
+                    k = int(ev.get("index"))
+                except (TypeError, ValueError):
+                    k = None
+                named[os.path.realpath(wd / str(ev["path"]))] = (str(ev.get("phase", "")) or None, k)
         for f in members:
-            p = named.get(os.path.realpath(f))
-            if p is not None:
-                roles[f] = {"run": None if run is None else str(run), "phase": p.phase,
-                            "phase_index": int(p.index)}
+            role = named.get(os.path.realpath(f))
+            if role is not None:
+                roles[f] = {"run": None if run is None else str(run), "phase": role[0],
+                            "phase_index": role[1]}
     return roles
 
 
@@ -375,9 +384,11 @@ def _connected(scheduler: str | None, workers: int | None):
     try:
         yield client, n
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        try:
+            client.close()
+        finally:
+            if cluster is not None:
+                cluster.close()
 
 
 @contextlib.contextmanager
@@ -472,9 +483,9 @@ def run_campaign(paths, output, options: CampaignOptions | None = None, *,
             return _run_locked(files, output, options, scheduler, workers, resume,
                                on_progress, row_group_rows, checkpoint_s)
         except _Abort as exc:
-            raise Interrupted(f"stopped at once by a second {exc.args[0]}; the table holds "
-                              "what its last checkpoint held; run the same command with "
-                              "--resume to finish", str(output)) from None
+            raise Interrupted(f"stopped at once by a second {exc.args[0]}; the table is the "
+                              "one published last (a checkpoint, or the first stop's); run "
+                              "the same command with --resume to finish", str(output)) from None
 
 
 def _run_locked(files, output, options, scheduler, workers, resume, on_progress,
@@ -482,11 +493,14 @@ def _run_locked(files, output, options, scheduler, workers, resume, on_progress,
     """:func:`run_campaign` once the output pair is locked."""
     old = _open_previous(output, options) if resume else None
     t0 = time.perf_counter()
-    with _quiet_dask(), _connected(scheduler, workers) as (client, n_workers):
+    state = _Run(total=len(files), t0=t0, on_progress=on_progress)
+    # The stop handlers span the cluster's start and close too: a signal while it starts
+    # stops the run at its first wait; a second one while it closes stops at once (exit
+    # 130), never Python's KeyboardInterrupt.
+    with _quiet_dask(), _graceful_stop(state), _connected(scheduler, workers) as (client, n_workers):
         address = client.scheduler.address
-        state = _Run(total=len(files), t0=t0, on_progress=on_progress)
         with _table.CampaignWriter(output, options.to_json(), row_group_rows=row_group_rows,
-                                   checkpoint_s=checkpoint_s) as writer, _graceful_stop(state):
+                                   checkpoint_s=checkpoint_s) as writer:
             known = old.analysed_sha256() if old is not None else frozenset()
             new = _ordered_outcomes(client, files, options, known, n_workers, state)
             merge = _Merge(old.iter_recordings() if old else iter(()), state)
