@@ -537,9 +537,11 @@ class StepUpdate:
     ----------
     tmatrix : TMatrix
         The updated T (its ``last_point`` is the new point).
-    kind : {"step", "anchor"}
-        ``anchor``: no increment to learn from (no base point, the same recording, or no
-        control change): F0 re-anchored through the point, T and P unchanged.
+    kind : {"step", "anchor", "repeat"}
+        ``anchor``: no base point (T's first point on this rotor); ``repeat``: the base
+        recording itself; in both F0 is re-anchored through the point, T and P unchanged.
+        A ``step`` with no control change learns nothing either (``explained`` None) but
+        is a point after its base all the same.
     correction : dict or None
         ``{"phase_deg", "gain", "residual_ratio"}`` of the structured correction applied,
         None when the predicted change was too small against the noise to fit it or the
@@ -550,7 +552,7 @@ class StepUpdate:
     inflation : float
         The covariance reset factor (1: none).
     explained : float or None
-        ``|dF - T_new dgamma| / |dF|`` after the update.
+        ``|dF - T_new dgamma| / |dF|`` after the update (None: nothing was learnt).
     record : dict
         The entry appended to ``parameters.updates`` (the model mismatch booked there).
     """
@@ -582,7 +584,7 @@ def update_from_point(tm: TMatrix, gamma, F, *, base: dict | None = None,
     1. The increment from the base point (``base``, else T's ``last_point``) to the new
        one: ``dgamma``, ``dF``. Without a base point, for the same recording, or with no
        control change, nothing about T can be learnt: F0 is re-anchored through the point
-       (``kind`` ``"anchor"``).
+       (``kind`` ``"anchor"``, ``"repeat"``, or a ``"step"`` that learns nothing).
     2. The step's predicted change ``T dgamma`` (T truncated by the rank rule, as the
        controller used it) against the achieved ``dF``: when the prediction stands
        ``fit_snr`` times above the noise of a load difference (``sqrt(2 sum sigma_i^2)``),
@@ -684,6 +686,14 @@ def update_from_point(tm: TMatrix, gamma, F, *, base: dict | None = None,
                              np.linalg.norm(dF - pred) / max(np.linalg.norm(pred), 1e-300)),
                          correction=correction, chi2=chi2, inflation=inflation,
                          explained=explained)
+        elif same:
+            entry["kind"] = "repeat"              # the base recording again: nothing new
+        else:
+            # no control change: nothing to learn about T, but still a point after its
+            # base (a drift the step policy judges like any step)
+            entry.update(kind="step", F_predicted=[float(v) for v in Fb],
+                         prediction_error=None, correction=None, chi2=None, inflation=1.0,
+                         explained=None)
     pop = np.asarray(tm.populated, dtype=bool)
     Tfull = np.full_like(tm.T, np.nan)
     Tfull[:, pop] = Tnew

@@ -185,3 +185,19 @@ def test_identify_without_mode_or_prior_is_bad_input(recordings):
     r = CliRunner().invoke(cli, ["identify", str(paths[0]), "-o", str(d / "x.json")])
     assert r.exit_code == 2 and "--mode" in r.output
     assert not (d / "x.json").exists()
+
+
+def test_a_step_without_control_change_learns_nothing_and_writes_valid_json(recordings, tmp_path):
+    d, paths = recordings
+    tm = identify(list(map(str, paths[:9])), "tracking")
+    lp = tm.last_point
+    F = np.asarray(lp["F"]) + np.sqrt(tm.noise_var)             # same controls, some drift
+    up = update_from_point(tm, np.asarray(lp["gamma_deg"]), F, record={"sha256": "9" * 64})
+    assert up.kind == "step" and up.explained is None and up.chi2 is None
+    np.testing.assert_array_equal(up.tmatrix.active, tm.active)
+    np.testing.assert_array_equal(up.record["F_explained"], lp["F"])
+    up.tmatrix.write(tmp_path / "T.json")
+    assert TMatrix.read(tmp_path / "T.json").parameters["updates"][-1]["chi2"] is None
+    again = update_from_point(up.tmatrix, np.asarray(lp["gamma_deg"]), F,
+                              record={"sha256": "9" * 64})
+    assert again.kind == "repeat"

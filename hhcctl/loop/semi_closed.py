@@ -1314,8 +1314,9 @@ def _update_t(run: _Run, k: int, phase: str, before: Path, after: Path) -> None:
             explained=up.explained)
     corr = (f"phase {up.correction['phase_deg']:+.1f} deg, gain x{up.correction['gain']:.3f}"
             if up.correction else "no phase/gain correction (change too small)")
-    run.on_event("identified", f"T updated after {phase} {k}: {corr}; "
-                 f"{100 * up.explained:.1f} % of the change left unexplained")
+    left = (f"{100 * up.explained:.1f} % of the change left unexplained"
+            if up.explained is not None else "no control change, nothing to learn")
+    run.on_event("identified", f"T updated after {phase} {k}: {corr}; {left}")
 
 
 class _GuardRun:
@@ -1357,7 +1358,9 @@ class _GuardRun:
             return Decision(**old["decision"])
         tm = TMatrix.read(_current_t(self.run))
         best = self.state.best_norm
-        pol = StepPolicy.from_tmatrix(tm, self.settings) if self.run.s.update_tmatrix else None
+        ups = tm.parameters.get("updates") or [{}]
+        pol = StepPolicy.from_tmatrix(tm, self.settings) \
+            if self.run.s.update_tmatrix and ups[-1].get("kind") == "step" else None
         if pol is not None and pol.last is not None and pol.steps:
             # the step policy's state, rebuilt from T's update history: what `solve` on
             # this T decides too
