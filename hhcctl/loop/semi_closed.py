@@ -36,9 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl.atomic_files import write_json_atomic
+from hhcctl.atomic_files import file_sha256, write_json_atomic
 from hhcctl.controls import gamma_from_controls
 from hhcctl.errors import FormatError, HhcctlError, InputError, RefusedError
+from hhcctl.hil.client import RigRefused, RigTimeout
+from hhcctl.hil.keys import key_id
+from hhcctl.input_files import load_json
 
 __all__ = ["LoopSettings", "LoopResult", "StepOutcome", "run_loop", "measure"]
 
@@ -416,9 +419,6 @@ class _Run:
         InputError
             The key is not the one the run was started with (nothing is sent then).
         """
-        from hhcctl.atomic_files import file_sha256
-        from hhcctl.hil.keys import key_id
-
         where = str(self.wd / JOURNAL)
         try:
             contents = self.journal.read()
@@ -485,8 +485,6 @@ class _Run:
         armed (its state report's trip count grew): the rig zeroed its inputs behind the
         run's back. The trip count is the truth; the heartbeat thread's own view (a lapse
         of acks) is only named in the message."""
-        from hhcctl.hil.client import RigTimeout
-
         if self.heartbeat is None:
             return
         wd = status_raw.get("watchdog") if isinstance(status_raw, dict) else None
@@ -610,8 +608,6 @@ class _Run:
         list of float
             The point's controls, deg.
         """
-        from hhcctl.hil.client import RigTimeout
-
         status = self.client.status()
         self.check_supervision(status.raw)
         gamma, comp, reapply = self._expected(phase, index, status)
@@ -835,8 +831,6 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
     schedule's seed drawn here when none was given, so a resume replays the same one)."""
     run_file = wd / RUN_FILE
     if resume:
-        from hhcctl.input_files import load_json
-
         saved, _ = load_json(run_file, what="run file")
         if not (isinstance(saved, dict) and isinstance(saved.get("settings"), dict)
                 and isinstance(saved.get("run_id"), str)):
@@ -875,8 +869,6 @@ def _drive(run: _Run, resume: bool) -> LoopResult:
     Anything else that ends it (an interrupt, a bug) leaves the rig's watchdog armed: the
     heartbeats stop and the rig ramps its dynamic inputs to zero after its timeout.
     """
-    from hhcctl.hil.client import RigRefused, RigTimeout
-
     _open(run, resume)
     try:
         try:
@@ -909,9 +901,6 @@ def _open(run: _Run, resume: bool) -> None:
             raise InputError("this run asks an operator to confirm each push (it was not "
                              "started with auto_approve): give confirm", str(run.wd))
     else:
-        from hhcctl.atomic_files import file_sha256
-        from hhcctl.hil.keys import key_id
-
         # the chain's first line: what run.json and the key must still be on resume
         run.log("start", run_id=run.run_id, settings=asdict(run.s),
                 run_sha256=file_sha256(run.wd / RUN_FILE), key_id=key_id(run.key))
@@ -951,8 +940,6 @@ def _verify_journaled_files(run: _Run) -> None:
     RefusedError
         Naming the file that is missing or changed.
     """
-    from hhcctl.atomic_files import file_sha256
-
     for (phase, index), e in sorted(run.done.items()):
         path = run.wd / e["path"]
         if not path.is_file():
