@@ -244,6 +244,25 @@ def _loop_args(udp, key, wd, live="0"):
             "--no-update-t", "--workdir", str(wd), "--seed", "3", "--live", live]
 
 
+#: node_modules holding @mcap/core and lz4js (``npm install @mcap/core lz4js``); the
+#: TypeScript reader's check runs only where it is given (HHCCTL_MCAP_CORE_NODE_PATH).
+MCAP_CORE = os.environ.get("HHCCTL_MCAP_CORE_NODE_PATH")
+
+
+def _mcap_core(path) -> dict | None:
+    """What @mcap/core (as Foxglove reads MCAP) finds in ``path``, CRCs checked; None
+    where node or the package is not there."""
+    import shutil
+
+    if not MCAP_CORE or shutil.which("node") is None:
+        return None
+    script = Path(__file__).parent / "mcap_core_check.mjs"
+    res = subprocess.run(["node", str(script), str(path)], capture_output=True, text=True,
+                         env={**os.environ, "NODE_PATH": MCAP_CORE}, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
 def _mcap_messages(path) -> list[tuple[str, int, bytes]]:
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -314,6 +333,9 @@ def test_loop_live_topics_match_the_journal_and_run_mcap_holds_the_run(rig_plain
     assert n["/recording/revolution"] == n["/recording/harmonics"] == n_revs
     logs = sorted(t for tp, t, _ in msgs if tp == "/loop/log")
     assert logs == sorted(T.log_time_of(e) for e in entries)
+    ts = _mcap_core(wd / "run.mcap")
+    if ts is not None:  # the TypeScript reader Foxglove uses agrees
+        assert ts["complete"] and ts["topics"] == dict(n)
 
     # convert of the work folder writes the same messages after the fact
     res = subprocess.run(HHCCTL + ["convert", str(wd), "-o", str(tmp_path / "again.mcap"),
@@ -352,6 +374,9 @@ def test_a_sigkilled_loop_leaves_run_mcap_readable_to_its_last_chunk(rig_plain, 
         except Exception as exc:  # the torn end: whatever was being written at the kill
             assert "Footer" not in type(exc).__name__
     assert got, "nothing readable"
+    ts = _mcap_core(wd / "run.mcap")
+    if ts is not None:
+        assert not ts["complete"] and ts["messages"] == len(got)
     # every chunk read passed its CRC; what it holds is a prefix of the run's timeline
     timeline = LoopTimeline(wd)
     expected = [m for e in entries for m in timeline.messages(e)]
@@ -385,3 +410,54 @@ def test_convert_refuses_a_folder_that_is_not_a_work_folder(tmp_path):
     assert "Traceback" not in res.stderr
     with pytest.raises(Exception, match="not a loop work folder"):
         convert_workfolder(tmp_path, tmp_path / "x.mcap")
+
+
+def test_a_full_queue_drops_its_oldest_events_and_counts_them():
+    from hhcctl.live.publisher import Publisher
+    from hhcctl.live.topics import LOOP_LOG, Message
+
+    gate = threading.Event()
+    written = []
+
+    class SlowSink:
+        def write(self, msg):
+            gate.wait(30)  # a sink that cannot keep up
+            written.append(msg.data)
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    pub = Publisher([SlowSink()], limits={"rig": 8})
+    pub.submit("rig", lambda: [Message(LOOP_LOG, 0, b"first")])
+    while pub.stats()["queued"]:  # the worker took the first one and is stuck in the sink
+        time.sleep(0.01)
+    for i in range(20):
+        pub.submit("rig", lambda i=i: [Message(LOOP_LOG, i, b"%d" % i)])
+    # every submit returned while the sink was still stuck (the gate is not open yet)
+    assert not gate.is_set()
+    assert pub.stats()["dropped"]["rig"] == 12 and pub.stats()["queued"] == 8
+    gate.set()
+    assert pub.wait_idle(30)
+    pub.close()
+    assert written == [b"first"] + [b"%d" % i for i in range(12, 20)]  # the newest 8 kept
+
+
+def test_an_observer_that_raises_never_stops_the_rig_or_the_journal(tmp_path):
+    from hhcctl.hil.server import make_rig
+    from hhcctl.journal import Journal
+
+    rig = make_rig(SCENARIO, b"k" * 32, seed=1)
+
+    def bad(rig_, revs):
+        raise RuntimeError("view broke")
+
+    rig.on_revolution = bad
+    rig.step(3)
+    assert rig.revolutions == 3 and rig.observer_faults == 3
+    j = Journal(tmp_path / "j.jsonl", listener=lambda e: 1 / 0)
+    j.append("start", x=1)
+    j.append("stop")
+    assert j.listener_faults == 2 and len(read_journal(tmp_path / "j.jsonl").entries) == 2
