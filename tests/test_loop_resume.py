@@ -273,10 +273,13 @@ def test_resume_with_another_key_sends_nothing_and_claims_no_stop(crashed, tmp_p
     other = tmp_path / "other.key"
     generate_key(other)
     lines = _lines(wd)
+    earlier = wd / "run.mcap"                  # the run's timeline so far: a refusal keeps it
+    earlier.write_bytes(b"the timeline of the run so far")
     with RigClient(handle.rig_address, load_key(key)) as c:
         seen = c.status().raw["counters"]
     code, out = resume_cli(other, wd)
     assert code == 2 and len(out.splitlines()) == 1, out
+    assert earlier.read_bytes() == b"the timeline of the run so far"
     assert "not the one the run was started with" in out and "nothing was sent" in out
     assert _lines(wd) == lines                       # no "dynamic inputs stopped" journaled
     with RigClient(handle.rig_address, load_key(key)) as c:

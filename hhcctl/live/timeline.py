@@ -359,9 +359,10 @@ class McapSink:
             return
         self.closed = True
         if self._w is None:
-            if self.path is None:
-                return  # never bound to a folder: nothing ran
-            self._open()  # an empty timeline is still a valid file
+            # Nothing was published (a run refused before its first journal line, e.g. a
+            # resume of a tampered folder): an existing timeline is that run's record and
+            # is left as it is; none is made.
+            return
         self._w.finish()
         self._f.flush()
         os.fsync(self._f.fileno())
