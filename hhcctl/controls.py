@@ -31,6 +31,8 @@ import numpy as np
 from hhcctl.errors import InputError
 
 __all__ = [
+    "hhc_deg_from_gamma",
+    "gamma_or_none",
     "limit_region",
     "describe_limit",
     "MODES",
@@ -150,11 +152,38 @@ def controls_fragment(mode: str, gamma, thrust_compensation: bool = False) -> di
     if mode == "tracking":
         frag = {"offsets_deg": g}
     else:
-        if len(g) != 2 * len(HHC_ORDERS):
-            raise InputError(f"HHC gamma has {len(g)} values, expected {2 * len(HHC_ORDERS)}")
-        frag = {"hhc_deg": {k: [g[2 * i], g[2 * i + 1]] for i, k in enumerate(HHC_KEYS)}}
+        frag = {"hhc_deg": hhc_deg_from_gamma(g)}
     frag["thrust_compensation"] = bool(thrust_compensation)
     return frag
+
+
+def hhc_deg_from_gamma(gamma) -> dict:
+    """The header's ``hhc_deg`` (``{"2": [c, s], ..., "5": [c, s]}``) from HHC gamma, deg.
+
+    The values are kept as given (no rounding): the rig stores the commanded floats.
+
+    Raises
+    ------
+    InputError
+        ``gamma`` does not hold two values per HHC order.
+    """
+    g = list(gamma)
+    if len(g) != 2 * len(HHC_ORDERS):
+        raise InputError(f"HHC gamma has {len(g)} values, expected {2 * len(HHC_ORDERS)}")
+    return {k: [g[2 * i], g[2 * i + 1]] for i, k in enumerate(HHC_KEYS)}
+
+
+def gamma_or_none(controls, mode: str) -> list[float] | None:
+    """Header ``controls`` as gamma (floats, deg), or None where they hold none for the mode.
+
+    For what shows or compares a rig's or a recording's controls and can do without them
+    (a report, a rig status, a replayed journal); a reader that needs them calls
+    `gamma_from_controls`, which says what is wrong.
+    """
+    try:
+        return [float(v) for v in gamma_from_controls(controls or {}, mode)]
+    except InputError:
+        return None
 
 
 def dynamic_list(controls: dict) -> list[float]:

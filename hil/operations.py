@@ -16,25 +16,17 @@ import secrets
 import time
 from dataclasses import dataclass, field
 
-from hhcctl.controls import ControlLimits, gamma_from_controls
+from hhcctl.controls import ControlLimits, gamma_or_none
 from hhcctl.errors import HhcctlError, RefusedError
 from hhcctl.hil import protocol as P
 from hhcctl.hil.client import RigClient, RigRefused, RigStatus, RigTimeout
 from hhcctl.journal import Journal
 from hhcctl.pipelines.proposal import Proposal
 
-__all__ = ["PushResult", "RecordResult", "push", "record", "rig_gamma", "check_against_rig"]
+__all__ = ["PushResult", "RecordResult", "push", "record", "check_against_rig"]
 
 #: Shortest wait between two polls of a recording, s.
 _MIN_POLL_S = 0.002
-
-
-def rig_gamma(mode: str, controls: dict) -> list[float] | None:
-    """The rig's controls (header form) as gamma, or None where it reports none."""
-    try:
-        return [float(v) for v in gamma_from_controls(controls, mode)]
-    except HhcctlError:
-        return None
 
 
 def check_against_rig(proposal: Proposal, status: RigStatus) -> None:
@@ -48,7 +40,7 @@ def check_against_rig(proposal: Proposal, status: RigStatus) -> None:
     if proposal.mode == "tracking" and len(proposal.gamma_deg) != nb:
         raise RefusedError(f"proposal has {len(proposal.gamma_deg)} blade offsets, the rig has "
                            f"{nb} blades", proposal.path)
-    current = rig_gamma(proposal.mode, status.target or status.controls)
+    current = gamma_or_none(status.target or status.controls, proposal.mode)
     proposal.verify(ControlLimits.from_rig(status.raw.get("limits", {})), current=current or [],
                     who="the rig's")
 
@@ -137,7 +129,7 @@ def push(client: RigClient, proposal: Proposal | str, *, operator: str, journal:
     except RefusedError as exc:
         journal.append("refused", stage="rig-limits", reason=str(exc), **base)
         raise
-    journal.append("shown", gamma_deg=prop.gamma_deg, replaces_deg=rig_gamma(prop.mode, status.controls),
+    journal.append("shown", gamma_deg=prop.gamma_deg, replaces_deg=gamma_or_none(status.controls, prop.mode),
                    **base)
     approved = True if confirm is None else bool(confirm(prop, status))
     if not approved:

@@ -36,7 +36,7 @@ import numpy as np
 
 from hhcctl.atomic_files import file_sha256
 from hhcctl.controls import HHC_KEYS as HHC_HARMONICS
-from hhcctl.controls import LIMIT_TOL_DEG, hhc_form
+from hhcctl.controls import LIMIT_TOL_DEG, hhc_deg_from_gamma, hhc_form
 from hhcctl.controls import dynamic_list as _dynamic_list
 from hhcctl.errors import InputError
 from hhcctl.input_files import is_finite_number, load_toml
@@ -299,8 +299,7 @@ def _with_dynamic(controls: dict, vec) -> dict:
     out = _copy_tree(controls)
     nb = len(controls["offsets_deg"])
     out["offsets_deg"] = [float(v) for v in vec[:nb]]
-    out["hhc_deg"] = {n: [float(vec[nb + 2 * i]), float(vec[nb + 2 * i + 1])]
-                      for i, n in enumerate(HHC_HARMONICS)}
+    out["hhc_deg"] = hhc_deg_from_gamma([float(v) for v in vec[nb:nb + 2 * len(HHC_HARMONICS)]])
     return out
 
 
@@ -611,7 +610,7 @@ class Rig:
         if mode == "tracking":
             new["offsets_deg"] = gamma
         else:
-            new["hhc_deg"] = {h: [gamma[2 * i], gamma[2 * i + 1]] for i, h in enumerate(HHC_HARMONICS)}
+            new["hhc_deg"] = hhc_deg_from_gamma(gamma)
         new["thrust_compensation"] = comp
         step = _dynamic_distance(new, self.target) if self.limits.max_step_deg > 0 else 0.0
         if self.limits.max_step_deg > 0 and step > self.limits.max_step_deg + LIMIT_TOL_DEG:

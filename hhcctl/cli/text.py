@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hhcctl.controls import describe_limit
+from hhcctl.controls import describe_limit, gamma_or_none
 
 __all__ = ["describe_proposal", "format_tmatrix", "format_analysis", "format_controls",
            "margin_lines", "format_operating_point"]
@@ -26,9 +26,7 @@ def describe_proposal(proposal, status=None) -> str:
     p = proposal
     now = None
     if status is not None:
-        from hhcctl.hil.operations import rig_gamma
-
-        now = rig_gamma(p.mode, status.controls)
+        now = gamma_or_none(status.controls, p.mode)
     kind = "blade offsets" if p.mode == "tracking" else "HHC coefficients"
     tag = ("signed with the rig key (keyed tag verified)" if p.authenticated else
            "signature not checked without the rig key: display only")

@@ -38,7 +38,7 @@ import numpy as np
 
 from hhcctl import __version__
 from hhcctl.atomic_files import file_sha256, write_json_atomic
-from hhcctl.controls import gamma_from_controls
+from hhcctl.controls import gamma_from_controls, gamma_or_none
 from hhcctl.errors import FormatError, HhcctlError, InputError, RefusedError
 from hhcctl.hil.client import RigRefused, RigTimeout
 from hhcctl.hil.keys import key_id
@@ -616,7 +616,7 @@ class _Run:
         gamma, comp, reapply = self._expected(phase, index, status)
         if _holds(status.target or status.controls, self.s.mode, gamma, comp):
             return gamma
-        found = _rig_gamma(status.target or status.controls, self.s.mode)
+        found = gamma_or_none(status.target or status.controls, self.s.mode)
         n = 1 + sum(1 for e in self.events if e.get("event") == "reapply"
                     and e.get("phase") == phase and e.get("index") == index)
         cid = f"{self.run_id}-{name}-re{n}"
@@ -628,7 +628,7 @@ class _Run:
         status = self.client.status()
         if not _holds(status.target, self.s.mode, gamma, comp):
             raise RigTimeout(f"{name}: the rig did not take the point's controls again "
-                             f"(it targets {_deg_text(_rig_gamma(status.target, self.s.mode))})")
+                             f"(it targets {_deg_text(gamma_or_none(status.target, self.s.mode))})")
         return gamma
 
     def record_point(self, phase: str, index: int, name: str) -> dict:
@@ -664,7 +664,7 @@ class _Run:
             self.check_supervision(self.client.status().raw)  # a trip just after it: a fault
             res = self.point(rr.path)
             amps, mean_amp, thrust = _figures(res, s.signals, s.harmonic)
-            got = _rig_gamma(res.controls, s.mode)
+            got = gamma_or_none(res.controls, s.mode)
             if not _holds(res.controls, s.mode, gamma, None):
                 self.log("recording_not_booked", phase=phase, index=index,
                          path=f"recordings/{out.name}", sha256=rr.sha256, controls=res.controls,
@@ -747,18 +747,10 @@ def _gamma_from(controls: dict, mode: str) -> list:
 _SAME_DEG = 1e-6
 
 
-def _rig_gamma(controls: dict, mode: str) -> list | None:
-    """Controls (header form) as gamma, None where they hold none for the mode."""
-    try:
-        return _gamma_from(controls or {}, mode)
-    except HhcctlError:
-        return None
-
-
 def _holds(controls: dict, mode: str, gamma, thrust_compensation) -> bool:
     """The controls (header form) are ``gamma`` (and the thrust compensation, when given
     and reported)."""
-    got = _rig_gamma(controls, mode)
+    got = gamma_or_none(controls, mode)
     if got is None or len(got) != len(gamma):
         return False
     if any(abs(a - b) > _SAME_DEG for a, b in zip(got, gamma)):

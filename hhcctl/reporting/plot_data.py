@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hhcctl.controls import gamma_or_none
 from hhcctl.errors import FormatError, InputError
 from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import HarmonicSet, load_harmonics, z_signals
@@ -241,15 +242,15 @@ def predicted_amps(proposal: dict | None, sigs, harmonic: int) -> np.ndarray:
 def _controls(inputs, wf, harmonic, signals, hub, phases):
     if wf is None:
         raise InputError("the control chart needs a loop work folder")
-    from hhcctl.reporting.report import _control_labels, _gamma_of
+    from hhcctl.reporting.report import _control_labels
 
     ks = [k for k in wf.steps_numbers() if k >= 1]
     rows, steps = [], []
     for k in ks:
         point = next((p for p in wf.steps if p.index == k), None)
-        g = _gamma_of(point.controls, wf.mode) if point is not None else None
+        g = gamma_or_none(point.controls, wf.mode) if point is not None else None
         if g is None:
-            g = _gamma_of((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
+            g = gamma_or_none((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
         if g is None:
             prop = wf.read_json(wf.proposals.get(k)) or {}
             g = prop.get("gamma_deg") if isinstance(prop.get("gamma_deg"), list) else None

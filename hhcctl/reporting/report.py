@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hhcctl.atomic_files import write_bytes_atomic
-from hhcctl.controls import control_labels, describe_limit, gamma_from_controls
+from hhcctl.controls import control_labels, describe_limit, gamma_or_none
 from hhcctl.errors import InputError
 from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import z_signals
@@ -221,15 +221,6 @@ def _f(x, fmt: str = ".4g", none: str = "-") -> str:
     return format(x, fmt) if _finite(x) else none
 
 
-def _gamma_of(controls: dict, mode: str):
-    """The control vector gamma from header controls, or None where they are malformed
-    (a report shows what it can)."""
-    try:
-        return [float(v) for v in gamma_from_controls(controls, mode)]
-    except InputError:
-        return None
-
-
 def _control_labels(mode: str, n: int) -> list[str]:
     if mode == "tracking":
         return [f"blade {b} ({name})" for b, name in enumerate(control_labels(mode, n), 1)]
@@ -256,13 +247,13 @@ def _final_gamma(wf: WorkFolder):
     the proposal."""
     fin = wf.final
     if fin is not None and fin.phase == "step":
-        g = _gamma_of(fin.controls, wf.mode)
+        g = gamma_or_none(fin.controls, wf.mode)
         if g is None and fin.analysis:
-            g = _gamma_of((wf.read_json(fin.analysis) or {}).get("controls", {}), wf.mode)
+            g = gamma_or_none((wf.read_json(fin.analysis) or {}).get("controls", {}), wf.mode)
         if g is not None:
             return g
         k = fin.index
-        g = _gamma_of((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
+        g = gamma_or_none((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
         if g is not None:
             return g
         prop = wf.read_json(wf.proposals.get(k)) or {}
