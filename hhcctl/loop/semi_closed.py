@@ -26,7 +26,6 @@ The library never prints: progress goes to the ``on_event`` callback, approval t
 
 from __future__ import annotations
 
-import json
 import os
 import secrets
 import time
@@ -921,7 +920,9 @@ def _journal_schedule(run: _Run) -> None:
     s, wd = run.s, run.wd
     if (wd / "schedule.json").exists() and run.done:
         # a run journaled before schedules were: its file is what it used
-        doc = json.loads((wd / "schedule.json").read_text())
+        doc, _ = load_json(wd / "schedule.json", what="schedule file")
+        if not (isinstance(doc, dict) and isinstance(doc.get("points_deg"), list)):
+            raise InputError("not a schedule file (no points_deg)", str(wd / "schedule.json"))
         points, seed = doc["points_deg"], doc.get("seed")
     else:
         sched = make_schedule(s.mode, s.limit, s.ident_points, seed=s.seed,
@@ -1432,7 +1433,7 @@ def _floor_z(tpath: Path, recording: Path) -> float:
 
 
 def _outcome(run: _Run, k: int, e: dict, baseline: dict, ppath: Path) -> StepOutcome:
-    doc = json.loads(ppath.read_text())
+    doc, _ = load_json(ppath, what="proposal")
     pred = doc.get("predicted", {})
     pamps = pred.get("amplitudes", {})
     sig_pred = [pamps[sg] for sg in run.s.signals if sg in pamps]
