@@ -44,6 +44,16 @@ def _looks_like_csv(head: bytes) -> bool:
     return False
 
 
+def _is_empty_csv(head: bytes) -> bool:
+    """A whole UTF-8 text holding nothing but a BOM, ``#`` comments and blank lines."""
+    try:
+        text = head.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return False
+    return "\x00" not in text and all(not ln.strip() or ln.lstrip().startswith("#")
+                                      for ln in text.splitlines())
+
+
 def sniff_format(path) -> str:
     """The format of a file from its first bytes.
 
@@ -58,6 +68,8 @@ def sniff_format(path) -> str:
     ------
     InputError
         No such file, a directory, no permission, not a regular file (FIFO, device).
+    FormatError
+        A short text of only a BOM, comments or blank lines (an empty CSV).
     """
     p = Path(path)
     if not p.exists():
@@ -77,6 +89,10 @@ def sniff_format(path) -> str:
         return "tdms"
     if _looks_like_csv(head):
         return "csv"
+    if head and len(head) < 4096 and _is_empty_csv(head):
+        # else the recording path reports "wrong magic", import an unknown format
+        raise FormatError("an empty CSV: only a byte-order mark, comments or blank lines, "
+                          "no header and no data", str(p), fault="empty_csv")
     return "unknown"
 
 
