@@ -35,9 +35,23 @@ analyze --resume`` on tables with five flips in the pages, a flip in the footer 
 the recordings table (held: exit 2, one line naming the file, nothing written); a second
 campaign on a locked ``-o`` (held: exit 1, one line). Printed as cases / held / broke.
 
+Import faults (issue 26; ``--import-only`` runs this area alone): faulty inputs written to a
+temp folder, each given to the real ``hhcctl inspect`` / ``import`` / ``analyze`` in a
+subprocess: TDMS ``wf_increment`` 0 / a string / 1e-300 / 1e300 and ``wf_start_offset``
+inf; TDMS and MF4 truncated and with bytes flipped at several offsets; tacho channels that
+never fire, a 1 kHz digital line, a noise channel; a German CSV with an empty cell; CSVs of
+only a BOM or only comments; an import map with one transducer and a 1x3 calibration and
+one with ``full_scale = [10, -10]``; a ``.tdx`` with channel scale 1e308 and one with more
+channels than ``MAX_CHANNELS``; ``--harmonics 5`` on 8 samples/rev. Held: exit 1 or 2,
+stderr exactly one line naming the file, no traceback, Python warning or logging line,
+no file left in the folder, within the bound (30 s); a flipped file may also be read in
+full (exit 0, nothing leaked), counted as ``damaged_read_in_full``. Printed as cases /
+held / broke with the command of every broken case.
+
 The machine may be shared: every timing has its baseline from the same run.
 
-Usage: ``python benchmarks/bench_reliability.py [--quick] [--kills N] [--fuzz N] [--out FILE.json]``.
+Usage: ``python benchmarks/bench_reliability.py [--quick] [--kills N] [--fuzz N] [--out FILE.json]
+[--campaign-only | --resume-only | --import-only]``.
 """
 
 from __future__ import annotations
@@ -503,6 +517,172 @@ def campaign_faults(flips_per_file: int = 400) -> dict:
             "seconds": round(time.perf_counter() - t0, 1)}
 
 
+def _hhcctl(args, timeout_s: float):
+    """The real CLI in a fresh process: its own stderr, where a library's warnings or
+    logging would land. Returns (exit code or None on timeout, stderr, seconds)."""
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, "-m", "hhcctl.cli", *map(str, args)],
+                           capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return None, "", time.perf_counter() - t0
+    return p.returncode, p.stderr, time.perf_counter() - t0
+
+
+#: stderr text that a one-line refusal must never hold: a traceback, a Python warning
+#: (``file.py:12: RuntimeWarning: ...``), a library's logging line.
+_LEAKS = ("Traceback", "Warning:", "WARNING", " - ERROR - ", "[nptdms", "[asammdf", "INFO:", "DEBUG:")
+
+
+def _judge(args, named: str, folder: Path, bound_s: float, may_read: bool = False):
+    """(why, exit code): why is '' when the case held: exit 1 or 2, stderr exactly one line naming ``named``, no
+    traceback, warning or logging line, no file left in ``folder``, within ``bound_s``.
+    ``may_read``: damaged bytes a format cannot detect (no checksum) may also be read in
+    full (exit 0) with no traceback, warning or logging line."""
+    before = set(folder.iterdir())
+    code, err, secs = _hhcctl(args, bound_s)
+    new = set(folder.iterdir()) - before
+    left = sorted(p.name for p in new)
+    for p in new:  # the next case starts from the same folder
+        p.unlink()
+    lines = err.splitlines()
+    leak = [w for w in _LEAKS if w in err]
+    if code is None:
+        return f"no answer within {bound_s:g} s", code
+    if code == 0 and may_read and not leak:
+        return "", code
+    if code not in (1, 2):
+        return f"exit {code}: {err.strip()[-300:]}", code
+    if len(lines) != 1 or named not in lines[0] or leak or left:
+        return (f"exit {code}, {len(lines)} stderr line(s){', leaks ' + str(leak) if leak else ''}"
+                f"{', left ' + str(left) if left else ''}: {err.strip()[:300]}"), code
+    return "", code
+
+
+def import_faults(quick: bool = False, bound_s: float = 30.0) -> dict:
+    """The probe's import faults (issue 26): faulty inputs written in a temp folder, each
+    given to the real ``hhcctl inspect`` / ``import`` / ``analyze`` as a subprocess;
+    cases / held / broke, the broken ones with their command (the generators are the
+    tests' own: ``tests/test_daq_real_files.py``, ``tests/daq_signals.py``,
+    ``tests/tdx_bytes.py``)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import numpy as np
+
+    import tdx_bytes as X
+    from test_daq_import import write_mf4, write_tdms
+    from test_daq_real_files import german_csv, rig, tdms_with
+    from hhcctl.formats.tedas import MAX_CHANNELS
+
+    t0 = time.perf_counter()
+    held, broke, accepted, slowest = 0, {}, 0, 0.0
+    n_damaged = 2 if quick else 4  # per format, truncated and flipped: ~2 min when loaded
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        out = root / "o.tdx"
+        cases = []  # (name, argv, the file the line must name, may_read)
+
+        def imp(src, *extra):
+            return ["import", src, "--tacho", "tacho", *extra, "-o", out]
+
+        for key, value in (("wf_increment", 0.0), ("wf_increment", "fast"),
+                           ("wf_increment", 1e-300), ("wf_increment", 1e300),
+                           ("wf_start_offset", float("inf"))):
+            src = tdms_with(root / f"{key}={value}.tdms", **{key: value})
+            cases += [(f"tdms {key}={value} import", imp(src), src.name, False),
+                      (f"tdms {key}={value} inspect", ["inspect", src], src.name, False)]
+        good = {"tdms": tdms_with(root / "good.tdms")}
+        t, chans = rig(20000, 0.5)
+        good["mf4"] = write_mf4(root / "good.mf4", [(t, chans)])
+        rng = np.random.default_rng(26)
+        for kind, src in good.items():
+            data = src.read_bytes()
+            for i, cut in enumerate(np.linspace(8, len(data) - 1, n_damaged).astype(int)):
+                bad = root / f"cut{i}.{kind}"
+                bad.write_bytes(data[:cut])
+                cases.append((f"{kind} truncated at {cut}/{len(data)}", imp(bad), bad.name, False))
+            # the metadata (lead-in, object list, MDF blocks) is where a flip changes what
+            # is read: the first files get 12 bytes flipped in the first 600, the others one
+            # byte anywhere (a flip in the samples, without a checksum, is read in full)
+            for i in range(n_damaged + 1):
+                offs = (rng.integers(0, 600, 12) if i <= n_damaged // 2
+                        else rng.integers(0, len(data), 1))
+                flipped = bytearray(data)
+                for off in offs:
+                    flipped[off] ^= 0xFF
+                bad = root / f"flip{i}.{kind}"
+                bad.write_bytes(bytes(flipped))
+                cases.append((f"{kind} bytes {sorted(offs.tolist())} flipped", imp(bad), bad.name,
+                              True))
+        noise = np.random.default_rng(3)
+        t, chans = rig(20000, 2.0, dead=(lambda t: noise.normal(0, 0.05, len(t)), "V"))
+        src = write_mf4(root / "dead.mf4", [(t, chans)])
+        cases.append(("tacho that never fires", imp(src)[:3] + ["dead", "-o", out], src.name, False))
+        t, chans = rig(20000, 1.0, line=(lambda t: 5.0 * ((t * 1000) % 1 < 0.5), "V"))
+        src = write_mf4(root / "dig.mf4", [(t, chans)])
+        cases.append(("tacho a 1 kHz digital line", ["import", src, "--tacho", "line", "-o", out],
+                      src.name, False))
+        t, chans = rig(50000, 1.0, hiss=(lambda t: noise.normal(0, 1.0, len(t)), "V"))
+        src = write_tdms(root / "hiss.tdms", 50000, chans)
+        cases.append(("tacho a noise channel", ["import", src, "--tacho", "hiss", "-o", out],
+                      src.name, False))
+        t, chans = rig(20000, 1.0)
+        src = german_csv(root / "hole.csv", t, chans)
+        lines = src.read_bytes().split(b"\r\n")
+        cells = lines[999].split(b";")
+        cells[2] = b""
+        lines[999] = b";".join(cells)
+        src.write_bytes(b"\r\n".join(lines))
+        cases.append(("German CSV with an empty cell",
+                      imp(src, "--time-column", "Zeit"), src.name, False))
+        for name, content in (("bom", b"\xef\xbb\xbf"), ("comments", b"# DIAdem export\r\n# Lauf 14\r\n")):
+            src = root / f"only_{name}.csv"
+            src.write_bytes(content)
+            cases += [(f"CSV of only a {name} {cmd}", argv, src.name, False) for cmd, argv in
+                      (("import", imp(src)), ("inspect", ["inspect", src]), ("analyze", ["analyze", src]))]
+        t, chans = rig(20000, 1.0)
+        src = write_mf4(root / "m.mf4", [(t, chans)])
+        chan = '[[channels]]\nname = "Z1"\nsource = "ai0"\n'
+        for name, text in (("one transducer, 1x3 calibration",
+                            chan + '[balance]\nloads = ["Fx", "Fy", "Fz"]\ntransducers = ["Z1"]\n'
+                            'calibration = [[1.0, 0.5, 0.2]]\n'),
+                           ("full_scale = [10, -10]", chan + "full_scale = [10, -10]\n")):
+            mp = root / f"map{len(cases)}.toml"
+            mp.write_text(text)
+            cases.append((f"import map {name}", imp(src, "--map", mp), mp.name, False))
+
+        def tdx(path, S=64, revs=20, **header):
+            h = X.header_dict(S=S, **header)
+            C = len(h["channels"])
+            path.write_bytes(X.preamble(h) + b"".join(X.block(r, X.sine_counts(S, C, r, amp=10))
+                                                      for r in range(revs)))
+            return path
+
+        src = tdx(root / "scale.tdx", scale=1e308)
+        cases += [(f".tdx channel scale 1e308 {c}", [c, src], src.name, False)
+                  for c in ("analyze", "inspect")]
+        src = tdx(root / "wide.tdx", S=8, revs=2,
+                  channels=tuple(f"c{i}" for i in range(MAX_CHANNELS + 1)))
+        cases += [(f".tdx header of {MAX_CHANNELS + 1} channels {c}", [c, src], src.name, False)
+                  for c in ("analyze", "inspect")]
+        src = tdx(root / "s8.tdx", S=8)
+        cases.append(("--harmonics 5 on 8 samples/rev", ["analyze", src, "--harmonics", "5"],
+                      src.name, False))
+        for name, argv, named, may_read in cases:
+            c0 = time.perf_counter()
+            why, code = _judge(argv, named, root, bound_s, may_read)
+            slowest = max(slowest, time.perf_counter() - c0)
+            if why:
+                cmd = "hhcctl " + " ".join(str(a).replace(str(root), "$TMP") for a in argv)
+                broke[name] = f"{cmd}  ->  {why}"
+            else:
+                held += 1
+                accepted += code == 0
+    return {"cases": held + len(broke), "held": held, "broke": len(broke), "broken": broke,
+            "damaged_read_in_full": accepted,
+            "bound_s": bound_s, "slowest_case_s": round(slowest, 1),
+            "seconds": round(time.perf_counter() - t0, 1), "loadavg": os.getloadavg()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -511,7 +691,15 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("--campaign-only", action="store_true", help="run the campaign faults only")
     ap.add_argument("--resume-only", action="store_true", help="run the resume faults only")
+    ap.add_argument("--import-only", action="store_true", help="run the import faults only")
     args = ap.parse_args()
+    if args.import_only:
+        r = import_faults(args.quick)
+        print(f"import faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}")
+        for name, why in r["broken"].items():
+            print(f"  broke: {name}: {why}")
+        print(json.dumps({"import_faults": r}), flush=True)
+        return
     if args.campaign_only:
         r = campaign_faults(100 if args.quick else 400)
         print(f"campaign faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}")
@@ -547,6 +735,8 @@ def main() -> None:
     res["resume_faults"] = resume_faults()
     r = res["resume_faults"]
     print(f"resume faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}", flush=True)
+    res["import_faults"] = r = import_faults(quick)
+    print(f"import faults: cases {r['cases']} / held {r['held']} / broke {r['broke']}", flush=True)
     res["machine"]["loadavg_end"] = os.getloadavg()
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))
