@@ -231,6 +231,8 @@ class ElasticRotorModel:
         bl.tab = math.radians(ds.tab_deg[i] * ds.tab_effectiveness) * self.tab_mask
         bl.tab_moment = (-ds.tab_moment_per_rad * math.radians(ds.tab_deg[i])
                          * self.tab_mask)
+        # the tab's own pitching moment integrated over the span, N m/m -> (n_psi,)
+        bl.tab_moment_sum = self.q_moment * ((self.ut * self.lift_gain * bl.tab_moment[None, :]) @ self.w)
         bl.dm = ds.imbalance_kg[i] * ds.imbalance_radius_m[i]
         # the imbalance mass rides on the blade's flap deflection at its radius
         bl.imb_kg, bl.imb_r = float(ds.imbalance_kg[i]), float(ds.imbalance_radius_m[i])
@@ -679,31 +681,45 @@ class ElasticRotorModel:
         the elastic deflections' parts), the section's pitch inertia and propeller moment
         ``-I_theta Omega^2 (theta'' + theta)`` of the total pitch, and the c.g.-offset
         mass's inertial and centrifugal moments, the same terms as the torsion equation's.
+        Each term is linear in one azimuth signal times a spanwise integral of the design
+        (:meth:`_torsion_integrals`), so the sum costs a few products of length n_psi.
         """
         nf = self.nf
         R, om2 = self.R, self.omega ** 2
+        k = self._torsion_integrals(bl)
         tdd = self.d2 @ theta_c
         dth = self.d1 @ theta_c
         qt, dqt, ddqt = q[nf], dq[nf], ddq[nf]
-        ws, rs = self.ws, self.rs
-        th_s = theta_c[:, None] + self.twist_s[None, :] + qt[:, None] * bl.tor_s[None, :]
-        thdd_s = tdd[:, None] + ddqt[:, None] * bl.tor_s[None, :]
-        wdd_s = ddq[:nf].T @ bl.phi_s[:nf]
-        w_s = q[:nf].T @ bl.dphi_s[:nf]                                     # slope w'
-        inertial = (-(bl.it * (thdd_s + th_s)) @ ws
-                    + (bl.m * bl.x_i * (wdd_s + rs[None, :] * w_s)) @ ws)
-        # aerodynamic moment per length about the elastic axis
-        aut = self.abs_ut
-        mom = (self.rotor.ac_offset_m * self.q_lift * aut * circ
-               + self.q_moment * self.ut * self.lift_gain * bl.tab_moment[None, :])
-        rate = dth[:, None] + dqt[:, None] * bl.tor_a[None, :]
+        inertial = (-bl.it * ((tdd + theta_c) * k["span"] + k["twist"] + (ddqt + qt) * k["tor"])
+                    + bl.m * bl.x_i * (ddq[:nf].T @ k["phi"] + q[:nf].T @ k["r_dphi"]))
+        aero = bl.tab_moment_sum
+        if self.rotor.ac_offset_m:
+            aero = aero + self.rotor.ac_offset_m * self.q_lift * ((self.abs_ut * circ) @ self.w)
         if self.am is None:
-            mom = mom - self.q_moment * aut * (np.pi / 8) * self.c_over_r * rate
+            aero = aero - self.q_moment * (np.pi / 8) * self.c_over_r * (
+                dth * k["aut"] + dqt * k["aut_tor"])
         else:
-            wdd_a = ddq[:nf].T @ bl.phi_a[:nf]
-            acc = tdd[:, None] + ddqt[:, None] * bl.tor_a[None, :]
-            mom = mom + om2 * self.am.moment(R * aut, wdd_a, rate, acc)
-        return om2 * inertial + R * (mom @ self.w)
+            am = self.am
+            aero = aero + om2 * am.mass * (
+                am.plunge_arm * (ddq[:nf].T @ k["phi_a"])
+                - am.rate_arm * R * (dth * k["aut"] + dqt * k["aut_tor"])
+                - am.inertia * (tdd * k["w"] + ddqt * k["tor_a"]))
+        return om2 * inertial + R * aero
+
+    def _torsion_integrals(self, bl: _Blade) -> dict:
+        """Spanwise integrals of one design for :meth:`_root_torsion` (cached on the design's
+        shared arrays: identical blades compute them once)."""
+        key = bl.design
+        cache = self.__dict__.setdefault("_torsion_cache", {})
+        if key not in cache:
+            ws, rs, w = self.ws, self.rs, self.w
+            cache[key] = {
+                "span": ws.sum(), "twist": ws @ self.twist_s, "tor": ws @ bl.tor_s,
+                "phi": bl.phi_s[:self.nf] @ ws, "r_dphi": bl.dphi_s[:self.nf] @ (ws * rs),
+                "aut": self.abs_ut @ w, "aut_tor": self.abs_ut @ (w * bl.tor_a),
+                "phi_a": bl.phi_a[:self.nf] @ w, "w": w.sum(), "tor_a": w @ bl.tor_a,
+            }
+        return cache[key]
 
     def _blade_index(self) -> np.ndarray:
         nb = self.rotor.blades
