@@ -3,7 +3,6 @@
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -58,7 +57,11 @@ def test_guard_reverts_a_divergent_step_on_a_rig_served_with_a_100_deg_phase_err
          "--duration", "300", "--response-phase-deg", "100", "--response-gain", "1"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        time.sleep(1.5)
+        # wait until the emulator answers (a loaded machine takes more than a second or
+        # two to import and build the plant), then run the loop against it
+        ready = CliRunner().invoke(cli, ["rig", "status", "--rig", f"127.0.0.1:{port}",
+                                         "--key", str(key), "--timeout", "120"])
+        assert ready.exit_code == 0, ready.output
         wd = tmp_path / "run"
         # a full first step (no damping) under 100 deg: the loads rise by ~50 %
         r = CliRunner().invoke(cli, [
