@@ -21,6 +21,7 @@ import numpy as np
 from hhcctl.atomic_files import check_output_path
 from hhcctl.errors import InputError
 from hhcctl.input_files import is_finite_number
+from hhcctl.labels import parse as parse_label
 from hhcctl.hil.controls import HHC_ORDERS
 
 __all__ = ["SimulationResult", "ScheduleSimulation", "simulate", "simulate_schedule", "point_path",
@@ -272,7 +273,7 @@ def _add_transient(plant, header, counts, baseline: dict, tau: float) -> np.ndar
 
     new = plant.steady_harmonics()
     chans = [c for c in header["channels"] if c["kind"] == "balance"]
-    K = max(int(k.rsplit(".", 1)[1][:-1]) for k in new if k.endswith("c"))
+    K = max(parse_label(k).order for k in new)
     delta = np.zeros((len(chans), 2 * K + 1))
     for i, ch in enumerate(chans):
         name = ch["name"]

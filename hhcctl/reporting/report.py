@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from hhcctl.atomic_files import write_bytes_atomic
-from hhcctl.controls import control_labels, describe_limit, gamma_from_controls
+from hhcctl.controls import control_labels, describe_limit, gamma_or_none
 from hhcctl.errors import InputError
-from hhcctl.pipelines.tmatrix import amplitude_noise_floor
+from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import z_signals
 from hhcctl.reporting.workfolder import WorkFolder, read_workfolder
 
@@ -221,15 +221,6 @@ def _f(x, fmt: str = ".4g", none: str = "-") -> str:
     return format(x, fmt) if _finite(x) else none
 
 
-def _gamma_of(controls: dict, mode: str):
-    """The control vector gamma from header controls, or None where they are malformed
-    (a report shows what it can)."""
-    try:
-        return [float(v) for v in gamma_from_controls(controls, mode)]
-    except InputError:
-        return None
-
-
 def _control_labels(mode: str, n: int) -> list[str]:
     if mode == "tracking":
         return [f"blade {b} ({name})" for b, name in enumerate(control_labels(mode, n), 1)]
@@ -256,13 +247,13 @@ def _final_gamma(wf: WorkFolder):
     the proposal."""
     fin = wf.final
     if fin is not None and fin.phase == "step":
-        g = _gamma_of(fin.controls, wf.mode)
+        g = gamma_or_none(fin.controls, wf.mode)
         if g is None and fin.analysis:
-            g = _gamma_of((wf.read_json(fin.analysis) or {}).get("controls", {}), wf.mode)
+            g = gamma_or_none((wf.read_json(fin.analysis) or {}).get("controls", {}), wf.mode)
         if g is not None:
             return g
         k = fin.index
-        g = _gamma_of((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
+        g = gamma_or_none((wf.pushed.get(k) or {}).get("applied") or {}, wf.mode)
         if g is not None:
             return g
         prop = wf.read_json(wf.proposals.get(k)) or {}
@@ -646,16 +637,14 @@ def _ident_html(wf: WorkFolder) -> str:
     tpath = wf.tmatrix
     row_units: dict = {}
     if tpath and Path(tpath).is_file():
-        from hhcctl.reporting.plot_data import read_tmatrix_doc
-
         try:
-            d = read_tmatrix_doc(tpath)
-            q = {**d["quality"], **q}
-            row_units = d.get("row_units") or {}
-            n_pop = sum(d["populated"])
-            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(d['rows'])} loads "
-                       f"(rows) by {len(d['columns'])} controls (columns), "
-                       + (f"all {n_pop} identified" if n_pop == len(d["columns"]) else
+            tm = TMatrix.read(tpath)
+            q = {**tm.quality, **q}
+            row_units = tm.row_units
+            n_pop = sum(tm.populated)
+            out.append(f"<p>T file <code>{_e(Path(tpath).name)}</code>: {len(tm.rows)} loads "
+                       f"(rows) by {len(tm.columns)} controls (columns), "
+                       + (f"all {n_pop} identified" if n_pop == len(tm.columns) else
                           f"{n_pop} of them identified")
                        + f"; {len(wf.idents)} identification points.</p>")
         except InputError as exc:
