@@ -9,10 +9,12 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
+from pathlib import Path
+
 from hhcctl.cli import cli
 from hhcctl.errors import FormatError, InputError
 from hhcctl.pipelines.analysis import analyze
-from hhcctl.reporting.plot_data import draw, draw_all, read_tmatrix_doc
+from hhcctl.reporting.plot_data import draw, draw_all
 from hhcctl.reporting.plots import plot_clock, plot_harmonics, plot_progression, plot_tmatrix, rotating_imbalance
 from hhcctl.reporting.workfolder import read_workfolder
 
@@ -62,7 +64,7 @@ def test_imbalance_from_recording_uses_its_azimuths(tmp_path):
     rec = write_recording(tmp_path / "r.tdx", c, s, az=az)
     res = draw("imbalance", [rec], tmp_path / "imb.png")
     with Image.open(res.paths[0]) as im:
-        assert im.size == res.size_px == (700, 700)
+        assert im.size == res.size_px == (1050, 1050)   # 7 in at 150 dpi
     ref = analyze(rec, harmonics=[1], signals=ZS, interference=False)
     np.testing.assert_allclose(res.c[0], [ref.stats(z, 1).c for z in ZS])
     np.testing.assert_allclose(res.s[0], [ref.stats(z, 1).s for z in ZS])
@@ -97,7 +99,7 @@ def test_progression_from_workfolder(tmp_path, wf):
     root, truth = wf
     res = draw("progression", [root], tmp_path / "p.png")
     with Image.open(res.paths[0]) as im:
-        assert im.size == (900, 500)
+        assert im.size == (1350, 840)   # 9 x 5.6 in at 150 dpi
     np.testing.assert_allclose(res.amp, truth["amp"].mean(axis=1))
     assert res.phase == truth["phase"]
     assert list(res.numbers) == list(range(1, 15))
@@ -175,26 +177,32 @@ def test_tmatrix_project_schema_drops_unpopulated_columns(tmp_path, wf):
     np.testing.assert_allclose(res.std_err, truth["se"][:, :4])
 
 
-def test_tmatrix_bare_schema_and_covariance(tmp_path):
-    T = [[1.0, -2.0], [3.0, 4.0], [0.5, 0.25]]
+def test_tmatrix_standard_errors_stored_or_from_covariance(tmp_path):
+    from hhcctl.pipelines.tmatrix import TMatrix
+    T = np.array([[1.0, -2.0], [3.0, 4.0], [0.5, 0.25]])
+    se = np.array([[0.1, 0.2], [0.3, 0.4], [0.05, 0.05]])
+    kw = dict(mode="tracking", rows=["Z1.1c", "Z1.1s", "Z2.1c"], columns=["dtheta_01", "dtheta_02"],
+              populated=[True, True], T=T)
     p = tmp_path / "t.json"
-    p.write_text(json.dumps({"rows": ["a", "b", "c"], "columns": ["u", "v"], "T": T,
-                             "std_err": [[0.1, 0.2], [0.3, 0.4], [0.05, 0.05]]}))
+    TMatrix(**kw, std_error=se, units={"rows": {r: "N" for r in kw["rows"]}}).write(p)
     res = draw("tmatrix", [p], tmp_path / "t.svg")
     np.testing.assert_allclose(res.T, T)
     np.testing.assert_allclose(res.std_err[1], [0.3, 0.4])
     assert ET.parse(res.paths[0]).getroot().tag.endswith("svg")
     # without standard errors: only the T panel
-    p.write_text(json.dumps({"rows": ["a", "b", "c"], "columns": ["u", "v"], "T": T}))
+    TMatrix(**kw).write(p)
     assert draw("tmatrix", [p], tmp_path / "t.png").std_err is None
     # standard errors from the covariance of a project T file
-    from hhcctl.pipelines.tmatrix import TMatrix
     tm = TMatrix(mode="tracking", rows=["Z1.1c", "Z1.1s"], columns=["dtheta_01", "dtheta_02"],
                  populated=[True, True], T=np.array([[1.0, 2.0], [3.0, 4.0]]),
                  P=np.array([[4.0, 0.5], [0.5, 9.0]]), noise_var=np.array([1.0, 0.25]))
     tm.write(tmp_path / "tc.json")
-    d = read_tmatrix_doc(tmp_path / "tc.json")
-    np.testing.assert_allclose(d["std_err"], [[2.0, 3.0], [1.0, 1.5]])
+    np.testing.assert_allclose(TMatrix.read(tmp_path / "tc.json").standard_errors(),
+                               [[2.0, 3.0], [1.0, 1.5]])
+    # a document that is not a project T file is refused, not drawn
+    p.write_text(json.dumps({"rows": ["a"], "columns": ["u"], "T": [[1.0]]}))
+    with pytest.raises(InputError, match="not a T-matrix file"):
+        draw("tmatrix", [p], tmp_path / "t.png")
 
 
 def test_tmatrix_plot_shape_errors(tmp_path):
@@ -207,7 +215,7 @@ def test_clock_from_workfolder(tmp_path, wf):
     root, truth = wf
     res = draw("clock", [root], tmp_path / "c.png")
     with Image.open(res.paths[0]) as im:
-        assert im.size == (700, 700)
+        assert im.size == (1050, 1050)
     assert res.steps == ["B", "1", "2", "3"]
     rows = [0, 11, 12, 13]
     np.testing.assert_allclose(res.c, truth["c"][rows])
@@ -256,7 +264,7 @@ def test_journal_truncated_tail_and_bad_line(tmp_path):
 def test_cli_plot_ok_and_bad_inputs(tmp_path, wf):
     root, _ = wf
     code, out = run(["plot", "progression", str(root), "-o", str(tmp_path / "p.png")])
-    assert code == 0 and "900 x 500 px" in out
+    assert code == 0 and "1350 x 840 px" in out
     code, out = run(["plot", "pie", str(root), "-o", str(tmp_path / "p.png")])
     assert_one_line_error(code, out, "unknown plot kind 'pie'")
     bad = tmp_path / "bad.tdx"
@@ -268,7 +276,7 @@ def test_cli_plot_ok_and_bad_inputs(tmp_path, wf):
     t = tmp_path / "noT.json"
     t.write_text(json.dumps({"rows": ["a"], "columns": ["u"]}))
     code, out = run(["plot", "tmatrix", str(t), "-o", str(tmp_path / "t.png")])
-    assert_one_line_error(code, out, "no T", str(t))
+    assert_one_line_error(code, out, "not a T-matrix file", str(t))
     code, out = run(["plot", "tmatrix", str(root / "T.json"), "-o", str(tmp_path / "t.jpg")])
     assert_one_line_error(code, out, ".jpg")
     code, out = run(["plot", "imbalance", str(root), "--signals", "Q7", "-o", str(tmp_path / "i.png")])
@@ -363,3 +371,52 @@ def test_plot_to_pdf(tmp_path, wf):
     assert_one_line_error(code, text, "--log-scale")
     code, text = run(["plot", "clock", str(root), "-o", str(tmp_path / "c.gif")])
     assert_one_line_error(code, text, ".png or .svg or .pdf")
+
+
+def test_nothing_is_clipped_and_legends_sit_outside_the_data(tmp_path, monkeypatch):
+    """Every plot kind of a work folder: the figure's tight bounding box (every artist,
+    labels and legend included) lies inside its canvas, and no legend overlaps the axes'
+    data area. Figures are drawn at 150-200 dpi."""
+    from hhcctl.reporting import plots
+    from hhcctl.reporting.plot_data import draw_all
+    from workfolder_fakes import make_hhc_workfolder, make_workfolder
+
+    figs = {}
+    real_save = plots._save
+
+    def keep(fig, out):
+        figs[Path(str(out)).stem + ":" + Path(str(out)).parent.name] = fig
+        return real_save(fig, out)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    root, _ = make_workfolder(tmp_path / "trk")
+    hroot = make_hhc_workfolder(tmp_path / "hhc")[0]
+    draw_all(root, out_dir=tmp_path / "p1")
+    draw_all(hroot, out_dir=tmp_path / "p2")
+    assert len(figs) == 10   # 6 tracking kinds, 4 of the HHC fake (no imbalance, no T)
+    assert 150 <= plots.DPI <= 200
+    for name, fig in figs.items():
+        r = fig.canvas.get_renderer()
+        tight = fig.get_tightbbox(r).transformed(fig.dpi_scale_trans)   # pixels
+        W, H = fig.bbox.width, fig.bbox.height
+        px = 1.0
+        assert tight.x0 >= -px and tight.y0 >= -px and tight.x1 <= W + px and tight.y1 <= H + px, \
+            (name, tight.bounds, (W, H))
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            if leg is None or ax.name == "polar":
+                continue
+            lb, ab = leg.get_window_extent(r), ax.get_window_extent(r)
+            overlap = max(0.0, min(lb.x1, ab.x1) - max(lb.x0, ab.x0)) * \
+                max(0.0, min(lb.y1, ab.y1) - max(lb.y0, ab.y0))
+            assert overlap <= 0.02 * lb.width * lb.height, (name, "legend over the data")
+
+
+def test_progression_is_logarithmic_with_identification_points(tmp_path):
+    from hhcctl.reporting.plots import plot_progression
+
+    res = plot_progression(tmp_path / "p.png", [130, 585, 300, 60, 8], ["baseline", "ident", "ident",
+                                                                       "step", "step"])
+    assert res.log
+    res = plot_progression(tmp_path / "q.png", [130, 60, 8], ["baseline", "step", "step"])
+    assert not res.log

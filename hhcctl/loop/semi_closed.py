@@ -36,9 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl.atomic_files import write_json_atomic
-from hhcctl.controls import gamma_from_controls
+from hhcctl import __version__
+from hhcctl.atomic_files import file_sha256, write_json_atomic
+from hhcctl.controls import gamma_from_controls, gamma_or_none
 from hhcctl.errors import FormatError, HhcctlError, InputError, RefusedError
+from hhcctl.hil.client import RigRefused, RigTimeout
+from hhcctl.hil.keys import key_id
+from hhcctl.input_files import load_json
+from hhcctl.labels import is_mean
+from hhcctl.pipelines.tmatrix import amplitude_noise_floor
 
 __all__ = ["LoopSettings", "LoopResult", "StepOutcome", "run_loop", "measure"]
 
@@ -416,9 +422,6 @@ class _Run:
         InputError
             The key is not the one the run was started with (nothing is sent then).
         """
-        from hhcctl.atomic_files import file_sha256
-        from hhcctl.hil.keys import key_id
-
         where = str(self.wd / JOURNAL)
         try:
             contents = self.journal.read()
@@ -485,8 +488,6 @@ class _Run:
         armed (its state report's trip count grew): the rig zeroed its inputs behind the
         run's back. The trip count is the truth; the heartbeat thread's own view (a lapse
         of acks) is only named in the message."""
-        from hhcctl.hil.client import RigTimeout
-
         if self.heartbeat is None:
             return
         wd = status_raw.get("watchdog") if isinstance(status_raw, dict) else None
@@ -610,14 +611,12 @@ class _Run:
         list of float
             The point's controls, deg.
         """
-        from hhcctl.hil.client import RigTimeout
-
         status = self.client.status()
         self.check_supervision(status.raw)
         gamma, comp, reapply = self._expected(phase, index, status)
         if _holds(status.target or status.controls, self.s.mode, gamma, comp):
             return gamma
-        found = _rig_gamma(status.target or status.controls, self.s.mode)
+        found = gamma_or_none(status.target or status.controls, self.s.mode)
         n = 1 + sum(1 for e in self.events if e.get("event") == "reapply"
                     and e.get("phase") == phase and e.get("index") == index)
         cid = f"{self.run_id}-{name}-re{n}"
@@ -629,7 +628,7 @@ class _Run:
         status = self.client.status()
         if not _holds(status.target, self.s.mode, gamma, comp):
             raise RigTimeout(f"{name}: the rig did not take the point's controls again "
-                             f"(it targets {_deg_text(_rig_gamma(status.target, self.s.mode))})")
+                             f"(it targets {_deg_text(gamma_or_none(status.target, self.s.mode))})")
         return gamma
 
     def record_point(self, phase: str, index: int, name: str) -> dict:
@@ -665,7 +664,7 @@ class _Run:
             self.check_supervision(self.client.status().raw)  # a trip just after it: a fault
             res = self.point(rr.path)
             amps, mean_amp, thrust = _figures(res, s.signals, s.harmonic)
-            got = _rig_gamma(res.controls, s.mode)
+            got = gamma_or_none(res.controls, s.mode)
             if not _holds(res.controls, s.mode, gamma, None):
                 self.log("recording_not_booked", phase=phase, index=index,
                          path=f"recordings/{out.name}", sha256=rr.sha256, controls=res.controls,
@@ -681,7 +680,11 @@ class _Run:
             booked = (out, apath, rr, res, verdict, amps, mean_amp, thrust)
             if verdict.steady and rr.settled:
                 break
-            self.on_event("unsteady", f"{tag}: not steady ({'; '.join(verdict.unsteady()) or 'rig did not settle'}), recording again")
+            why = '; '.join(verdict.unsteady()) or 'rig did not settle'
+            self.log("recording_unsteady", phase=phase, index=index, attempt=attempt,
+                     path=f"recordings/{out.name}", reason=why,
+                     retry=attempt < s.max_records)
+            self.on_event("unsteady", f"{tag}: not steady ({why}), recording again")
         if booked is None:
             raise _Stop("fault", f"{name}: {s.max_records} recordings made at controls other than "
                                  f"the point's {_deg_text(gamma)}; none booked", fault=True)
@@ -744,18 +747,10 @@ def _gamma_from(controls: dict, mode: str) -> list:
 _SAME_DEG = 1e-6
 
 
-def _rig_gamma(controls: dict, mode: str) -> list | None:
-    """Controls (header form) as gamma, None where they hold none for the mode."""
-    try:
-        return _gamma_from(controls or {}, mode)
-    except HhcctlError:
-        return None
-
-
 def _holds(controls: dict, mode: str, gamma, thrust_compensation) -> bool:
     """The controls (header form) are ``gamma`` (and the thrust compensation, when given
     and reported)."""
-    got = _rig_gamma(controls, mode)
+    got = gamma_or_none(controls, mode)
     if got is None or len(got) != len(gamma):
         return False
     if any(abs(a - b) > _SAME_DEG for a, b in zip(got, gamma)):
@@ -835,8 +830,6 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
     schedule's seed drawn here when none was given, so a resume replays the same one)."""
     run_file = wd / RUN_FILE
     if resume:
-        from hhcctl.input_files import load_json
-
         saved, _ = load_json(run_file, what="run file")
         if not (isinstance(saved, dict) and isinstance(saved.get("settings"), dict)
                 and isinstance(saved.get("run_id"), str)):
@@ -864,7 +857,8 @@ def _settings_of_run(settings: LoopSettings, wd: Path, resume: bool) -> tuple[Lo
         "harmonic": s.harmonic, "steps": s.steps, "target_pct": s.target_pct,
         "auto_approve": s.auto_approve, "ident_points": s.ident_points,
         "thrust_compensation": s.thrust_compensation,
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}}
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "software": f"hhcctl {__version__}"}}
     write_json_atomic(run_file, doc)
     return s, run_id
 
@@ -875,8 +869,6 @@ def _drive(run: _Run, resume: bool) -> LoopResult:
     Anything else that ends it (an interrupt, a bug) leaves the rig's watchdog armed: the
     heartbeats stop and the rig ramps its dynamic inputs to zero after its timeout.
     """
-    from hhcctl.hil.client import RigRefused, RigTimeout
-
     _open(run, resume)
     try:
         try:
@@ -909,9 +901,6 @@ def _open(run: _Run, resume: bool) -> None:
             raise InputError("this run asks an operator to confirm each push (it was not "
                              "started with auto_approve): give confirm", str(run.wd))
     else:
-        from hhcctl.atomic_files import file_sha256
-        from hhcctl.hil.keys import key_id
-
         # the chain's first line: what run.json and the key must still be on resume
         run.log("start", run_id=run.run_id, settings=asdict(run.s),
                 run_sha256=file_sha256(run.wd / RUN_FILE), key_id=key_id(run.key))
@@ -951,8 +940,6 @@ def _verify_journaled_files(run: _Run) -> None:
     RefusedError
         Naming the file that is missing or changed.
     """
-    from hhcctl.atomic_files import file_sha256
-
     for (phase, index), e in sorted(run.done.items()):
         path = run.wd / e["path"]
         if not path.is_file():
@@ -989,13 +976,21 @@ def _verify_journaled_files(run: _Run) -> None:
                                    f"{e.get('step')}) is missing; refusing to resume", str(ppath))
 
 
+def _journal_zeroed(run: _Run, before_what: str, before: dict, why: str) -> None:
+    """Journal (and say) that the rig's dynamic inputs were set to zero, and from what."""
+    run.log("controls_zeroed", before=before_what, previous=before, reason=why)
+    run.on_event("note", f"rig inputs set to zero before the {before_what}: {why}")
+
+
 def _baseline(run: _Run) -> None:
     """Dynamic inputs to zero under the run's thrust-compensation setting (T differs with
     and without it, so every point of a run shares it), then the baseline recording."""
     s = run.s
     if ("baseline", 0) not in run.done:
-        run.set_controls([0.0] * len(_gamma_from(run.client.status().controls, s.mode)),
-                         "baseline")
+        before = run.client.status().controls
+        run.set_controls([0.0] * len(_gamma_from(before, s.mode)), "baseline")
+        _journal_zeroed(run, "baseline", before, "the baseline is recorded with every dynamic "
+                        "input at zero")
     base = run.record_point("baseline", 0, "000-baseline")
     run.on_event("baseline", f"baseline: {amps_text(base, s.harmonic)}", entry=base)
 
@@ -1032,7 +1027,7 @@ def _identification(run: _Run) -> None:
         q = tm.quality if hasattr(tm, "quality") else {}
         run.log("identified", tmatrix="T.json", version_file=_t_name(0), sha256=digest,
                 quality=_plain(q))
-        run.on_event("identified", _describe_quality(q), quality=q)
+        run.on_event("identified", _describe_quality(q, _unit_of(tm)), quality=q)
 
 
 def _steps(run: _Run) -> None:
@@ -1052,7 +1047,10 @@ def _steps(run: _Run) -> None:
     if k0 == 1 and s.steps and run.find("pushed", step=1) is None:
         # As in the paper: all dynamic inputs back to zero before the controller starts,
         # so the rig applies what the first proposal starts from (the baseline's state).
+        before = run.client.status().controls
         run.set_controls([0.0] * len(_gamma_from(baseline["controls"], s.mode)), "zero")
+        _journal_zeroed(run, "step 1", before, "as in the paper, every dynamic input back to "
+                        "zero before the controller starts")
         run.wait_settled()      # the operator is shown a rig at zero, as the proposal assumes
     if s.steps and (s.update_tmatrix or s.guard):
         from hhcctl.pipelines.identification import noise_variance
@@ -1296,8 +1294,9 @@ def _update_t(run: _Run, k: int, phase: str, before: Path, after: Path) -> None:
             explained=up.explained)
     corr = (f"phase {up.correction['phase_deg']:+.1f} deg, gain x{up.correction['gain']:.3f}"
             if up.correction else "no phase/gain correction (change too small)")
-    run.on_event("identified", f"T updated after {phase} {k}: {corr}; "
-                 f"{100 * up.explained:.1f} % of the change left unexplained")
+    left = (f"{100 * up.explained:.1f} % of the change left unexplained"
+            if up.explained is not None else "no control change, nothing to learn")
+    run.on_event("identified", f"T updated after {phase} {k}: {corr}; {left}")
 
 
 class _GuardRun:
@@ -1339,7 +1338,9 @@ class _GuardRun:
             return Decision(**old["decision"])
         tm = TMatrix.read(_current_t(self.run))
         best = self.state.best_norm
-        pol = StepPolicy.from_tmatrix(tm, self.settings) if self.run.s.update_tmatrix else None
+        ups = tm.parameters.get("updates") or [{}]
+        pol = StepPolicy.from_tmatrix(tm, self.settings) \
+            if self.run.s.update_tmatrix and ups[-1].get("kind") == "step" else None
         if pol is not None and pol.last is not None and pol.steps:
             # the step policy's state, rebuilt from T's update history: what `solve` on
             # this T decides too
@@ -1417,7 +1418,7 @@ def _floor_z(tpath: Path, recording: Path) -> float:
     from hhcctl.pipelines.tmatrix import TMatrix
 
     tm = TMatrix.read(tpath)
-    rows = [r for r in tm.rows if not r.endswith(".0")]
+    rows = [r for r in tm.rows if not is_mean(r)]
     if tm.noise_var is None or not rows:
         return float("inf")
     idx = [tm.rows.index(r) for r in rows]
@@ -1487,13 +1488,24 @@ def _plain(x):
     return x
 
 
-def _describe_quality(q: dict) -> str:
-    """One line: points, condition of the excitation, residual against noise, LOO error."""
+def _unit_of(tm) -> str:
+    """The load unit of T's rows when they share one (else empty)."""
+    rows = tm.units.get("rows") if isinstance(getattr(tm, "units", None), dict) else None
+    units = set(rows.values()) if isinstance(rows, dict) else set()
+    return units.pop() if len(units) == 1 else ""
+
+
+def _describe_quality(q: dict, unit: str = "") -> str:
+    """One line: points, condition of the excitation, residual against noise, LOO error.
+
+    The noise floor is that of an n/rev amplitude (:func:`amplitude_noise_floor`, the
+    report's and the plot's figure), averaged (RMS) over the controlled signals; residual
+    and leave-one-out errors are per coefficient."""
     if not q:
         return "T identified"
+    u = f" {unit}" if unit else ""
 
-    def rms(key):
-        v = q.get(key)
+    def rms(v):
         if isinstance(v, dict) and v:
             return float(np.sqrt(np.mean(np.square(list(v.values())))))
         return v if isinstance(v, (int, float)) else None
@@ -1501,11 +1513,13 @@ def _describe_quality(q: dict) -> str:
     parts = [f"{q['points_used']} points"] if "points_used" in q else []
     if isinstance(q.get("condition"), (int, float)):
         parts.append(f"excitation condition {q['condition']:.3g}")
-    for key, name in (("residual_rms", "residual RMS"), ("noise_floor", "noise floor"),
-                      ("loo_rms", "leave-one-out RMS")):
-        v = rms(key)
+    for key, name in (("residual_rms", "residual RMS"), ("loo_rms", "leave-one-out RMS")):
+        v = rms(q.get(key))
         if v is not None:
-            parts.append(f"{name} {v:.3g}")
+            parts.append(f"{name} {v:.3g}{u} per coefficient")
+    nf = rms(amplitude_noise_floor(q.get("noise_floor") or {}))
+    if nf is not None:
+        parts.append(f"noise floor {nf:.3g}{u} (n/rev amplitude)")
     if q.get("outliers"):
         parts.append(f"outliers: {', '.join(map(str, q['outliers']))}")
     return "T identified: " + ", ".join(parts)
