@@ -101,3 +101,197 @@ def test_the_rules_catch_a_crossing(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("def f():\n    from hhcctl.pipelines.harmonics import check_orders\n")
     assert any(_within(i, "hhcctl.pipelines") for i in _imports(bad))
+
+
+# -- imports at the top unless heavy; no import cycle (issue 20 item 6) -------------------
+#: third-party packages slow to import or optional: only these may be imported inside a
+#: function (docs/architecture.md)
+HEAVY = {"scipy", "matplotlib", "dask", "distributed", "pyarrow", "asammdf", "nptdms",
+         "foxglove", "pandas", "clarabel", "qpsolvers", "daqp"}
+
+#: modules not yet converted -> the light internal modules they still import inside a
+#: function. Only shrinks: a module or a pair not listed here fails the test.
+LAZY_LIGHT_ALLOWED: dict = {
+    'hhcctl.campaign.engine': ['hhcctl.atomic_files', 'hhcctl.errors', 'hhcctl.input_files', 'hhcctl.pipelines.analysis', 'hhcctl.reporting.workfolder'],
+    'hhcctl.campaign.table': ['hhcctl.controls', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.identification'],
+    'hhcctl.cli.arguments': ['hhcctl.pipelines.harmonics'],
+    'hhcctl.cli.cmd_campaign': ['hhcctl.pipelines.analysis'],
+    'hhcctl.cli.cmd_identify': ['hhcctl.errors', 'hhcctl.pipelines.defaults', 'hhcctl.pipelines.excitation', 'hhcctl.pipelines.identification', 'hhcctl.pipelines.tmatrix'],
+    'hhcctl.cli.cmd_import': ['hhcctl.formats.daq.channel_map', 'hhcctl.formats.daq.importer'],
+    'hhcctl.cli.cmd_live': ['hhcctl.live.layout', 'hhcctl.live.session'],
+    'hhcctl.cli.cmd_loop': ['hhcctl.cli.cmd_live', 'hhcctl.cli.progress', 'hhcctl.cli.text', 'hhcctl.errors', 'hhcctl.hil.model_error', 'hhcctl.loop.demo', 'hhcctl.loop.semi_closed', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.defaults'],
+    'hhcctl.cli.cmd_plant': ['hhcctl.hil.sensitivity', 'hhcctl.reporting.fanplot'],
+    'hhcctl.cli.cmd_plot': ['hhcctl.reporting.plot_data', 'hhcctl.reporting.report'],
+    'hhcctl.cli.cmd_recordings': ['hhcctl', 'hhcctl.formats.daq.summary', 'hhcctl.formats.mcap', 'hhcctl.formats.opening', 'hhcctl.live.timeline', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.harmonics'],
+    'hhcctl.cli.cmd_rig': ['hhcctl.atomic_files', 'hhcctl.cli.cmd_live', 'hhcctl.hil.keys', 'hhcctl.hil.model_error', 'hhcctl.hil.operations', 'hhcctl.hil.server'],
+    'hhcctl.cli.cmd_simulate': ['hhcctl.hil.simulate'],
+    'hhcctl.cli.cmd_solve': ['hhcctl.hil.keys', 'hhcctl.pipelines.defaults', 'hhcctl.pipelines.proposal', 'hhcctl.pipelines.solvers'],
+    'hhcctl.cli.options': ['hhcctl.cli.arguments', 'hhcctl.cli.rig_settings', 'hhcctl.hil.client', 'hhcctl.hil.keys', 'hhcctl.live.publisher'],
+    'hhcctl.cli.rig_settings': ['hhcctl.input_files'],
+    'hhcctl.cli.text': ['hhcctl.pipelines.analysis'],
+    'hhcctl.formats.daq.channel_map': ['hhcctl.input_files'],
+    'hhcctl.formats.daq.csv_reader': ['hhcctl.formats.daq', 'hhcctl.formats.daq.sources'],
+    'hhcctl.formats.daq.importer': ['hhcctl.atomic_files', 'hhcctl.controls', 'hhcctl.formats.opening', 'hhcctl.formats.tedas', 'hhcctl.input_files'],
+    'hhcctl.formats.daq.resample': ['hhcctl.errors'],
+    'hhcctl.formats.daq.summary': ['hhcctl.formats.opening'],
+    'hhcctl.formats.mcap.reader': ['hhcctl.formats.tedas'],
+    'hhcctl.formats.mcap.writer': ['hhcctl.formats.opening'],
+    'hhcctl.formats.opening': ['hhcctl.formats.daq.csv_reader', 'hhcctl.formats.daq.mdf_reader', 'hhcctl.formats.daq.tdms_reader', 'hhcctl.formats.mcap', 'hhcctl.formats.tedas'],
+    'hhcctl.hil.elastic_rotor': ['hhcctl.hil.wake'],
+    'hhcctl.hil.model_error': ['hhcctl.pipelines.response_correction'],
+    'hhcctl.hil.plant': ['hhcctl.hil.model_error'],
+    'hhcctl.hil.rig': ['hhcctl.formats.tedas'],
+    'hhcctl.hil.server': ['hhcctl.hil.plant', 'hhcctl.hil.plant_host'],
+    'hhcctl.hil.simulate': ['hhcctl.formats.tedas', 'hhcctl.hil.disturbances', 'hhcctl.hil.model_error', 'hhcctl.hil.plant', 'hhcctl.hil.scenarios', 'hhcctl.pipelines.excitation'],
+    'hhcctl.hil.steady': ['hhcctl.hil.elastic_rotor'],
+    'hhcctl.live.timeline': ['hhcctl.atomic_files'],
+    'hhcctl.loop.demo': ['hhcctl.errors', 'hhcctl.hil.keys', 'hhcctl.hil.rig', 'hhcctl.hil.server', 'hhcctl.loop.semi_closed', 'hhcctl.reporting.report'],
+    'hhcctl.loop.semi_closed': ['hhcctl.controls', 'hhcctl.formats.opening', 'hhcctl.hil.client', 'hhcctl.hil.keys', 'hhcctl.hil.operations', 'hhcctl.journal', 'hhcctl.loop.guard', 'hhcctl.loop.supervision', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.defaults', 'hhcctl.pipelines.excitation', 'hhcctl.pipelines.identification', 'hhcctl.pipelines.proposal', 'hhcctl.pipelines.tmatrix'],
+    'hhcctl.loop.supervision': ['hhcctl.journal'],
+    'hhcctl.pipelines.controller': ['hhcctl.pipelines.response_correction', 'hhcctl.pipelines.solvers'],
+    'hhcctl.pipelines.excitation': ['hhcctl.input_files'],
+    'hhcctl.pipelines.identification': ['hhcctl.pipelines.analysis', 'hhcctl.pipelines.batch_ls', 'hhcctl.pipelines.harmonics', 'hhcctl.pipelines.rls', 'hhcctl.pipelines.stationarity'],
+    'hhcctl.pipelines.proposal': ['hhcctl.errors', 'hhcctl.input_files', 'hhcctl.pipelines', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.controller', 'hhcctl.pipelines.defaults', 'hhcctl.pipelines.step_policy', 'hhcctl.pipelines.tmatrix'],
+    'hhcctl.reporting.fanplot': ['hhcctl.hil.blade_modes', 'hhcctl.hil.scenarios'],
+    'hhcctl.reporting.harmonic_sets': ['hhcctl.formats.opening', 'hhcctl.formats.tedas', 'hhcctl.pipelines.analysis'],
+    'hhcctl.reporting.plot_data': ['hhcctl.reporting', 'hhcctl.reporting.plots', 'hhcctl.reporting.report'],
+    'hhcctl.reporting.plots': ['hhcctl.controls'],
+    'hhcctl.reporting.report': ['hhcctl', 'hhcctl.atomic_files', 'hhcctl.errors', 'hhcctl.journal', 'hhcctl.pipelines.proposal'],
+}
+
+#: import cycles (lazy imports included) being broken by a change in flight; none may be
+#: added, and a listed one may only lose members
+CYCLES_ALLOWED = [
+    {"hhcctl.formats.mcap", "hhcctl.formats.mcap.writer", "hhcctl.formats.opening"},
+    {"hhcctl.reporting.plot_data", "hhcctl.reporting.report"},
+]
+
+
+def _internal(name: str) -> str | None:
+    """The module of ours that an imported dotted name is, or lies in; None if external."""
+    parts = name.split(".")
+    for k in range(len(parts), 0, -1):
+        if ".".join(parts[:k]) in MODULES:
+            return ".".join(parts[:k])
+    return None
+
+
+def _split_imports(path: Path) -> tuple[set, set]:
+    """``(top, lazy)``: dotted names imported at module level and inside functions."""
+    top, lazy = set(), set()
+
+    def visit(node, in_function):
+        for child in ast.iter_child_nodes(node):
+            inner = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef,
+                                                      ast.Lambda))
+            if isinstance(child, ast.Import):
+                names = {a.name for a in child.names}
+            elif isinstance(child, ast.ImportFrom) and child.module and child.level == 0:
+                # "from pkg import mod" imports pkg.mod; "from mod import name" only mod
+                names = {child.module}
+                for a in child.names:
+                    sub = f"{child.module}.{a.name}"
+                    if _internal(sub) not in (None, _internal(child.module)):
+                        names.add(sub)
+            else:
+                visit(child, inner)
+                continue
+            (lazy if inner else top).update(names)
+
+    visit(ast.parse(path.read_text(), str(path)), False)
+    return top, lazy
+
+
+SPLIT = {m: _split_imports(p) for m, p in MODULES.items()}
+
+
+def _heavy_reason(module: str, _seen=None) -> str | None:
+    """The heavy package ``module`` imports at its top level, transitively (its parent
+    packages included: importing a.b runs a/__init__), or None for a light module."""
+    _seen = set() if _seen is None else _seen
+    if module in _seen:
+        return None
+    _seen.add(module)
+    parts = module.split(".")
+    deps = {".".join(parts[:k]) for k in range(1, len(parts))} & set(MODULES)
+    for name in SPLIT[module][0]:
+        own = _internal(name)
+        if own is None:
+            if name.split(".")[0] in HEAVY:
+                return name.split(".")[0]
+        elif own != module:
+            deps.add(own)
+    for dep in sorted(deps):
+        why = _heavy_reason(dep, _seen)
+        if why:
+            return why
+    return None
+
+
+def _lazy_light(module: str) -> set:
+    out = set()
+    for name in SPLIT[module][1]:
+        own = _internal(name)
+        if own is not None and own != module and _heavy_reason(own) is None:
+            out.add(own)
+    return out
+
+
+def test_heavy_rule_sees_heavy_modules():
+    assert _heavy_reason("hhcctl.labels") is None and _heavy_reason("hhcctl.errors") is None
+    assert _heavy_reason("hhcctl.campaign.table") is not None   # pandas at its top
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_no_lazy_import_of_a_light_module(module):
+    extra = _lazy_light(module) - set(LAZY_LIGHT_ALLOWED.get(module, ()))
+    assert not extra, (f"{module} imports {sorted(extra)} inside a function: they import no "
+                       f"heavy package, so the import belongs at the top of the module")
+
+
+def _cycles() -> list[set]:
+    """Strongly connected components of more than one module, every import counted."""
+    graph = {m: {o for n in SPLIT[m][0] | SPLIT[m][1] if (o := _internal(n)) not in (None, m)}
+             for m in MODULES}
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def connect(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                connect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(comp)
+
+    for v in sorted(graph):
+        if v not in index:
+            connect(v)
+    return out
+
+
+def test_no_import_cycle():
+    new = [sorted(c) for c in _cycles() if not any(c <= known for known in CYCLES_ALLOWED)]
+    assert not new, f"import cycles (lazy imports counted): {new}"
+
+
+def test_cycle_finder_finds_a_cycle():
+    saved = dict(SPLIT)
+    try:
+        SPLIT["hhcctl.errors"] = ({"hhcctl.labels"}, set())
+        assert any({"hhcctl.errors", "hhcctl.labels"} <= c for c in _cycles())
+    finally:
+        SPLIT.clear()
+        SPLIT.update(saved)

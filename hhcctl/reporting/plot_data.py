@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hhcctl.controls import gamma_or_none
+from hhcctl.controls import control_labels, gamma_or_none
 from hhcctl.errors import FormatError, InputError
 from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import HarmonicSet, load_harmonics, z_signals
 from hhcctl.reporting.workfolder import PHASES, WorkFolder, is_workfolder, read_workfolder
 
-__all__ = ["draw", "draw_all", "plot_data", "predicted_mean", "predicted_amps",
+__all__ = ["draw", "draw_all", "plot_data", "predicted_mean", "predicted_amps", "control_display_labels",
            "signal_noise_floor", "KIND_NAMES", "NOT_IN_MODE", "ALL_FILES"]
 
 KIND_NAMES = ("imbalance", "progression", "harmonics", "tmatrix", "clock", "controls")
@@ -92,6 +92,14 @@ def _parse_phases(text, n: int) -> list[str]:
     if len(out) != n:
         raise InputError(f"--phases lists {len(out)} phases for {n} data points")
     return out
+
+
+def control_display_labels(mode: str, n: int) -> list[str]:
+    """The first ``n`` control names as plots and the report show them
+    (``"blade 1 (dtheta_01)"`` in tracking, the HHC labels otherwise)."""
+    if mode == "tracking":
+        return [f"blade {b} ({name})" for b, name in enumerate(control_labels(mode, n), 1)]
+    return control_labels(mode)[:n]
 
 
 # ------------------------------------------------------------------------------------
@@ -242,8 +250,6 @@ def predicted_amps(proposal: dict | None, sigs, harmonic: int) -> np.ndarray:
 def _controls(inputs, wf, harmonic, signals, hub, phases):
     if wf is None:
         raise InputError("the control chart needs a loop work folder")
-    from hhcctl.reporting.report import _control_labels
-
     ks = [k for k in wf.steps_numbers() if k >= 1]
     rows, steps = [], []
     for k in ks:
@@ -261,7 +267,7 @@ def _controls(inputs, wf, harmonic, signals, hub, phases):
         raise InputError("the work folder has no controller step yet", wf.path)
     if len({len(r) for r in rows}) != 1:
         raise InputError("the steps' control vectors differ in length", wf.path)
-    labels = _control_labels(wf.mode, len(rows[0]))
+    labels = control_display_labels(wf.mode, len(rows[0]))
     if wf.mode == "tracking":
         labels = [f"blade {b + 1}" for b in range(len(rows[0]))]
     run = {**(wf.run.get("settings") or {}), **wf.run}

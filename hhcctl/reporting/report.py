@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from hhcctl.atomic_files import write_bytes_atomic
-from hhcctl.controls import control_labels, describe_limit, gamma_or_none
+from hhcctl.controls import describe_limit, gamma_or_none
 from hhcctl.errors import InputError
 from hhcctl.pipelines.tmatrix import TMatrix, amplitude_noise_floor
 from hhcctl.reporting.harmonic_sets import z_signals
+from hhcctl.reporting.plot_data import control_display_labels, draw_all, predicted_amps
 from hhcctl.reporting.workfolder import WorkFolder, read_workfolder
 
 __all__ = ["write_report", "write_pdf", "ReportResult", "PdfResult", "final_tables", "FinalTables",
@@ -221,12 +222,6 @@ def _f(x, fmt: str = ".4g", none: str = "-") -> str:
     return format(x, fmt) if _finite(x) else none
 
 
-def _control_labels(mode: str, n: int) -> list[str]:
-    if mode == "tracking":
-        return [f"blade {b} ({name})" for b, name in enumerate(control_labels(mode, n), 1)]
-    return control_labels(mode)[:n]
-
-
 def _proposal_check(path) -> str:
     """The proposal's integrity and own limits as the report states them (its T file may
     have been updated by later steps, so the file check is the push's, not the report's)."""
@@ -305,7 +300,7 @@ def final_tables(workdir) -> FinalTables:
         ft.final_label = fin.name
     g = _final_gamma(wf)
     if g is not None:
-        labels = _control_labels(wf.mode, len(g))
+        labels = control_display_labels(wf.mode, len(g))
         if wf.mode == "tracking" and ft.paper:
             p1, p3 = PAPER["table1_offsets_deg"], PAPER["table3_offsets_deg"]
             for b, (lab, v) in enumerate(zip(labels, g)):
@@ -334,8 +329,6 @@ def final_tables(workdir) -> FinalTables:
             r = 100.0 * d / b if f is not None and b > 0 else None
             pb, pd, pp = paper.get(s, (None, None, None))
             ft.reduction.append((s, pb, pd, pp, b, f, d, r))
-        from hhcctl.reporting.plot_data import predicted_amps
-
         A = np.array([[wf.harmonics_of(p, n, wf.signals or None).amp(s, n) for s in sigs]
                       for p in wf.points])
         P = np.array([predicted_amps(wf.read_json(wf.proposals.get(p.index)), sigs, n)
@@ -964,8 +957,6 @@ def write_report(workdir, out_html, *, plots_dir=None) -> ReportResult:
     InputError, FormatError
         Not a work folder, an unreadable journal or analysis, a bad output path.
     """
-    from hhcctl.reporting.plot_data import draw_all
-
     out = Path(out_html)
     if not out.parent.is_dir():
         raise InputError("the output folder does not exist", str(out))
