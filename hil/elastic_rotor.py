@@ -53,6 +53,7 @@ from hhcctl.hil.controls import blade_pitch_rad
 from hhcctl.hil.inflow import gain_matrix
 from hhcctl.hil.rotor import _fourier_derivatives
 from hhcctl.hil.unsteady_aero import KUSSNER, WAGNER, ApparentMass, prandtl_glauert
+from hhcctl.hil.wake import PrescribedWake
 
 __all__ = ["ElasticRotorModel", "InflowPath"]
 
@@ -399,8 +400,6 @@ class ElasticRotorModel:
         nf = self.nf
         nd = nf + 1
         from scipy.linalg import lu_solve
-
-        from hhcctl.hil.wake import PrescribedWake
 
         rp = self.rotor
         ct = thrust_N / (rp.air_density * self.disc_area * self.tip_speed ** 2)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hhcctl.errors import InputError
+from hhcctl.pipelines.response_correction import rotate_rows
 
 __all__ = ["ModelError", "PerturbedModel", "parse_model_error"]
 
@@ -98,8 +99,6 @@ class ModelError:
         -------
         ndarray, same shape
         """
-        from hhcctl.pipelines.response_correction import rotate_rows
-
         return rotate_rows(J, list(outputs), self.phase_deg, self.gain)
 
 

@@ -29,6 +29,7 @@ from hhcctl.hil.elastic_rotor import InflowPath
 from hhcctl.hil.rotor import harmonic_synthesis_matrix
 from hhcctl.hil.scenarios import Scenario, load_scenario
 from hhcctl.hil.steady import N_HARMONICS, SteadyModel, parse_output_label
+from hhcctl.hil.model_error import PerturbedModel
 
 __all__ = ["RotorPlant", "Revolutions", "jacobian", "STATUS_OVERRANGE", "STATUS_SPEED"]
 
@@ -141,8 +142,6 @@ class RotorPlant:
             # the one hook of the model-error layer: the response around trim; such a
             # plant keeps its own steady cache and ranges (the shared ones are the
             # scenario's unperturbed response)
-            from hhcctl.hil.model_error import PerturbedModel
-
             self.model = PerturbedModel(self.model, model_error,
                                         applied_vector(validate_controls(self._trim, self.nb),
                                                        self.nb))

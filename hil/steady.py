@@ -19,6 +19,7 @@ from hhcctl.errors import InputError, SolverError
 from hhcctl.hil.balance import Balance
 from hhcctl.hil.controls import n_applied, zero_controls
 from hhcctl.hil.rotor import LOADS, RotorModel, harmonics_of
+from hhcctl.hil.elastic_rotor import ElasticRotorModel
 
 __all__ = ["SteadyModel", "N_HARMONICS", "parse_output_label"]
 
@@ -57,8 +58,6 @@ class SteadyModel:
         self.nb = scenario.rotor.blades
         rp = scenario.rotor
         if rp.model == "elastic":
-            from hhcctl.hil.elastic_rotor import ElasticRotorModel
-
             self.rotor = ElasticRotorModel(rp, scenario.condition, scenario.dissimilarity,
                                            trim_thrust_N=scenario.trim.thrust_N)
         elif rp.model == "rigid":

@@ -56,6 +56,8 @@ from hhcctl.labels import parse_or_none
 from hhcctl.errors import InputError, SolverError
 from hhcctl.pipelines import defaults as _defaults
 from hhcctl.pipelines.solvers.base import QPProblem, Solution
+from hhcctl.pipelines.response_correction import rotate_rows
+from hhcctl.pipelines.solvers import get_backend
 
 __all__ = ["ControlSpec", "ControlResult", "ControlStep", "Controller", "solve_control", "verify",
            "amplitudes", "reduction_pct", "control_groups", "robustness", "CONSTRAINTS", "FORMS"]
@@ -133,8 +135,6 @@ def robustness(rows: list[str], F: np.ndarray, dF: np.ndarray, w_F=1.0) -> dict:
     wF = np.asarray(w_F, dtype=float)
     if wF.ndim == 0:
         wF = np.array([0.0 if not _parse_row(r)[1] else float(wF) for r in rows])
-    from hhcctl.pipelines.response_correction import rotate_rows
-
     Jd = rotate_rows(dF, rows, 90.0, 1.0)                     # (c, s) turned by +90 deg
     d2 = float(dF @ (wF * dF))
     a, b = float(F @ (wF * dF)), float(F @ (wF * Jd))
@@ -343,8 +343,6 @@ class Controller:
 
     def __init__(self, spec: ControlSpec, solver: str = "clarabel", options: dict | None = None,
                  limit_tol: float = 1e-9, kkt_tol: float = 1e-6):
-        from hhcctl.pipelines.solvers import get_backend
-
         self.spec = spec
         self.limit_tol, self.kkt_tol = float(limit_tol), float(kkt_tol)
         if not (self.limit_tol >= 0 and self.kkt_tol > 0):

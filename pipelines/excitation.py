@@ -24,6 +24,7 @@ import numpy as np
 from hhcctl.errors import InputError
 from hhcctl.atomic_files import write_json_atomic
 from hhcctl.controls import control_labels, controls_fragment
+from hhcctl.input_files import load_json
 
 __all__ = ["Schedule", "make_schedule", "read_schedule", "SHAPES"]
 
@@ -92,8 +93,6 @@ def read_schedule(path) -> Schedule:
         Missing or unreadable file, not a schedule, points of the wrong shape.
     """
     import math
-
-    from hhcctl.input_files import load_json
 
     # Bounded like every input: a regular file, a size and nesting cap, finite numbers.
     doc, _ = load_json(path, what="a JSON schedule")

@@ -41,6 +41,7 @@ from hhcctl.live.topics import (
     log_time_of,
 )
 from hhcctl.pipelines.harmonics import block_coefficients
+from hhcctl.atomic_files import check_output_path, replacing
 
 __all__ = ["LoopTimeline", "McapSink", "convert_workfolder", "ConvertResult", "RUN_MCAP",
            "HARMONIC_ORDERS", "balance_topics"]
@@ -401,8 +402,6 @@ def convert_workfolder(workdir, out_path, *, compression: str = "lz4",
     FormatError
         A damaged journal (torn last lines are skipped, journal.py's policy).
     """
-    from hhcctl.atomic_files import check_output_path, replacing
-
     wd = Path(workdir)
     journal = wd / _JOURNAL
     if not journal.is_file():

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 
 from hhcctl.errors import HhcctlError, RefusedError
+from hhcctl.journal import utc_now
 
 __all__ = ["Heartbeat", "RunLock", "LockHolder", "LOCK_FILE"]
 
@@ -249,8 +250,6 @@ class RunLock:
                     raise RefusedError(f"another loop ({who}) is running in this work folder; "
                                        "wait for it or stop it first", os.path.dirname(self.path))
                 self.stale = holder if holder is not None and holder.pid != os.getpid() else None
-                from hhcctl.journal import utc_now
-
                 doc = {"pid": os.getpid(), "started": _start_time(os.getpid()), "since_utc": utc_now()}
                 os.ftruncate(fd, 0)
                 os.pwrite(fd, (json.dumps(doc) + "\n").encode(), 0)
