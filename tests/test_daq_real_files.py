@@ -475,3 +475,23 @@ def test_a_sine_tacho_at_few_samples_per_revolution_is_not_taken_for_noise(tmp_p
     src = write_csv(tmp_path / "sine.csv", t, chans)
     r = run("import", src, "--tacho", "pickup", "--tacho-level", 0.0, "-o", tmp_path / "s.tdx")
     assert r.exit_code == 0, r.output
+
+
+def test_damaged_mf4_prints_no_asammdf_logging(tmp_path):
+    """asammdf logs what it cannot parse (``asammdf - ERROR - could not parse header block
+    comment``) on a stderr handler of its own: held back, so a damaged MF4 is one line."""
+    src = tmp_path / "good.mf4"
+    write_mf4(src, [rig(20000, 0.5)])
+    data = src.read_bytes()
+    out = tmp_path / "o.tdx"
+    # the header block's XML comment lies in the first 600 bytes: the probe's damage
+    flips = [38, 235, 246, 319, 321, 375, 405, 427, 527, 579, 584, 599]
+    flipped = bytearray(data)
+    for a in flips:
+        flipped[a] ^= 0xFF
+    bad = tmp_path / "flip.mf4"
+    bad.write_bytes(bytes(flipped))
+    for cmd in (("import", bad, "--tacho", "tacho", "-o", out), ("inspect", bad)):
+        p = cli_process(*cmd)
+        assert "asammdf -" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+        assert p.returncode in (0, 2) and len(p.stderr.splitlines()) <= 1, p.stderr

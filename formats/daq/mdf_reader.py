@@ -9,6 +9,9 @@ file, so irregular masters work too).
 
 from __future__ import annotations
 
+import logging
+from contextlib import contextmanager
+
 import numpy as np
 
 from hhcctl.errors import FormatError, InputError
@@ -25,6 +28,31 @@ def _iso(dt) -> str | None:
         return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
     except (AttributeError, ValueError):
         return None
+
+
+@contextmanager
+def _asammdf_log_held():
+    """asammdf's own console logging held back while it reads for us.
+
+    asammdf gives its ``asammdf`` logger a stderr handler of its own and logs what it
+    finds wrong in a file (``asammdf - ERROR - could not parse header block comment``)
+    before hhcctl raises its one-line error about the same file; those handlers are held
+    above CRITICAL while asammdf works and restored after. As a decorator: every method
+    that calls into asammdf.
+    """
+    try:
+        import asammdf  # noqa: F401  (it installs its handler when first imported)
+    except ImportError:
+        pass  # MdfSource says what to install
+    handlers = list(logging.getLogger("asammdf").handlers)
+    levels = [h.level for h in handlers]
+    for h in handlers:
+        h.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for h, level in zip(handlers, levels):
+            h.setLevel(level)
 
 
 def _open_quietly(asammdf, src) -> str | None:
@@ -147,6 +175,7 @@ class MdfSource(TimeSource):
         asammdf cannot read the file (truncated, corrupt).
     """
 
+    @_asammdf_log_held()
     def __init__(self, path: str):
         super().__init__(path)
         asammdf = require("asammdf", self.path)
@@ -187,6 +216,7 @@ class MdfSource(TimeSource):
         self._number(ordered)
         self._prefetch: dict = {}
 
+    @_asammdf_log_held()
     def _whole_group(self, tb: int) -> None:
         """Read every channel of a small group in one ``MDF.select`` (about twice as fast
         as one ``get`` per channel); the samples wait in ``_prefetch`` until asked for.
@@ -205,6 +235,7 @@ class MdfSource(TimeSource):
         if sigs:
             self._prefetch[("t", tb)] = sigs[0].timestamps
 
+    @_asammdf_log_held()
     def _read_values(self, ch, i0, i1):
         gi, ci = ch.key
         if self.n_blocks(ch.timebase) == 1:
@@ -242,6 +273,7 @@ class MdfSource(TimeSource):
                              f"samples of shape {v.shape[1:] or '()'})", self.path)
         return v.astype(np.float64, copy=False)
 
+    @_asammdf_log_held()
     def _read_times(self, tb, i0, i1):
         if self.n_blocks(tb) == 1:
             if ("t", tb) not in self._prefetch:
