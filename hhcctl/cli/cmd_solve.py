@@ -8,6 +8,10 @@ from hhcctl.cli import text
 from hhcctl.cli.arguments import DEGREES, FiniteFloat
 from hhcctl.cli.options import (config_option, echo_json, json_option, limit_option, require_rig,
                                 settle_option)
+from hhcctl.hil.keys import load_key
+from hhcctl.pipelines.defaults import load_defaults
+from hhcctl.pipelines.proposal import propose_next
+from hhcctl.pipelines.solvers import available
 
 __all__ = ["solve_cmd"]
 
@@ -56,10 +60,6 @@ def solve_cmd(current, tmatrix, limit, thrust, thrust_compensation, constraint, 
     loads, or a refusal (exit 1) after a second one. The proposal is signed with the rig
     key (HMAC-SHA256): only a key holder can make a proposal that push and the loop accept.
     """
-    from hhcctl.hil.keys import load_key
-    from hhcctl.pipelines.defaults import load_defaults
-    from hhcctl.pipelines.proposal import propose_next
-
     rs = require_rig(key_path=key_path, limit=limit,
                      need=("key",) if limit is not None else ("key", "limit_deg"))
     key = load_key(rs.key)  # before any work: a bad key is bad input
@@ -82,7 +82,5 @@ def solve_cmd(current, tmatrix, limit, thrust, thrust_compensation, constraint, 
 
 
 def _list_solvers(ctx):
-    from hhcctl.pipelines.solvers import available
-
     click.echo("\n".join(available()))
     ctx.exit(0)

@@ -17,6 +17,9 @@ from pathlib import Path
 
 from hhcctl.input_files import load_json, require_regular_file
 from hhcctl.errors import FormatError, InputError
+from hhcctl.formats.opening import open_recording
+from hhcctl.formats.tedas import read_header
+from hhcctl.pipelines.analysis import analyze
 
 __all__ = ["HarmonicSet", "load_harmonics", "from_analysis", "from_doc", "z_signals",
            "DEFAULT_Z_AZIMUTH_DEG"]
@@ -141,9 +144,7 @@ def _recording_azimuths(path: Path) -> dict:
         with os.fdopen(require_regular_file(path, "recording"), "rb") as f:
             magic = f.read(8)
         if magic == b"TEDASX01":
-            from hhcctl.formats.tedas import read_header
             return _azimuths_from_header(read_header(path))
-        from hhcctl.formats.opening import open_recording
         rec = open_recording(path)
         return {c.name: float(c.meta["azimuth_deg"]) for c in rec.channels
                 if isinstance(c.meta.get("azimuth_deg"), (int, float))}
@@ -256,7 +257,5 @@ def load_harmonics(path, harmonics=(1,), signals=None, hub: bool = False) -> lis
                 raise InputError("the analysis document holds no recording", str(p))
             return [from_doc(d, p) for d in doc["recordings"]]
         return [from_doc(doc, p)]
-    from hhcctl.pipelines.analysis import analyze
-
     res = analyze(p, harmonics=list(harmonics), signals=signals, hub=hub, interference=False)
     return [from_analysis(res, _recording_azimuths(p))]
