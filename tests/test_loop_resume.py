@@ -72,10 +72,27 @@ def _wait(pred, timeout_s, what):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def kill_when(rig, key, wd, hang_at, journaled, extra=()):
+#: ``hhcctl loop`` whose T update after step 1 never returns: killed between step 1's
+#: recording (and its result) and its T update and guard decision.
+_HANG_IN_T_UPDATE = r'''
+import sys, time
+import hhcctl.loop.semi_closed as sc
+real = sc._update_t
+def update(run, k, phase, before, after):
+    if phase == "step" and k == 1:
+        time.sleep(3600)
+    return real(run, k, phase, before, after)
+sc._update_t = update
+from hhcctl.cli import main
+sys.argv = ["hhcctl"] + sys.argv[2:]
+main()
+'''
+
+
+def kill_when(rig, key, wd, hang_at, journaled, extra=(), child=_CHILD):
     """Run the probe's loop command, SIGKILL it once ``journaled(entries)`` holds, and wait
     until the rig's watchdog has zeroed the rig."""
-    cmd = [sys.executable, "-c", _CHILD, hang_at, "loop", "--rig", rig.rig_address, "--key",
+    cmd = [sys.executable, "-c", child, hang_at, "loop", "--rig", rig.rig_address, "--key",
            str(key), "--mode", "tracking", "--limit", "0.3", "--workdir", str(wd),
            "--ident-points", "10", "--steps", "3", "--revs", "16", "--auto-approve",
            "--seed", "5", *extra]
@@ -286,3 +303,33 @@ def test_resume_with_another_key_sends_nothing_and_claims_no_stop(crashed, tmp_p
         now = c.status().raw["counters"]
     # the rig saw no frame other than our own two status requests
     assert sum(now["accepted"].values()) - sum(seen["accepted"].values()) == 1
+
+
+def test_killed_before_a_steps_t_update_the_resume_updates_t_and_judges_before_the_next_step(
+        rig, tmp_path):
+    """A crash between step 1's recording and its T update: the resume does the update and
+    the guard's decision (once each) before step 2 is solved, never skips them."""
+    handle, key = rig
+    wd = tmp_path / "run"
+
+    def step1_result(ev):
+        return any(e["event"] == "step_result" and e.get("step") == 1 for e in ev)
+
+    kill_when(handle, key, wd, "-", step1_result, child=_HANG_IN_T_UPDATE)
+    ev = _journal(wd)
+    assert not any(e["event"] in ("t_updated", "guard") and e.get("step") == 1 for e in ev)
+    resume(handle, key, wd)
+    ev = _journal(wd)
+
+    def first(pred):
+        return next((i for i, e in enumerate(ev) if pred(e)), None)
+
+    i_t = first(lambda e: e["event"] == "t_updated" and e.get("step") == 1
+                and e.get("phase") == "step")
+    i_g = first(lambda e: e["event"] == "guard" and e.get("step") == 1)
+    i_p2 = first(lambda e: e["event"] == "proposal" and e.get("step") == 2)
+    assert i_t is not None and i_g is not None and i_t < i_g, [e["event"] for e in ev]
+    assert i_p2 is None or i_g < i_p2
+    assert sum(e["event"] == "step_result" and e.get("step") == 1 for e in ev) == 1
+    assert sum(e["event"] == "t_updated" and e.get("step") == 1 for e in ev) == 1
+    assert off_their_controls(wd) == []

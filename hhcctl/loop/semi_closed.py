@@ -1039,8 +1039,10 @@ def _steps(run: _Run) -> None:
     baseline = run.done[("baseline", 0)]
     current = wd / baseline["path"]
     k0 = 1
+    before_last = current           # the recording step k0 - 1 was taken from
     for k in range(1, s.steps + 1):
         if ("step", k) in run.done:
+            before_last = current
             current = wd / run.done[("step", k)]["path"]
             k0 = k + 1
         if ("revert", k) in run.done:
@@ -1061,13 +1063,33 @@ def _steps(run: _Run) -> None:
         # any step is pushed (a resumed run is refused again, never skips it)
         noise_variance(TMatrix.read(_current_t(run)))
     guard = _GuardRun(run, baseline) if s.guard else None
+    if k0 > 1:
+        # A crash after step k0 - 1 was recorded may have come before its result, T update,
+        # guard decision or revert were journaled: those are done now, each once (what is
+        # journaled is taken as it is), before the next step is solved from them; a resume
+        # never skips them, nor steps on after a journaled stop.
+        k = k0 - 1
+        current = _after_step(run, k, before_last, run.done[("step", k)], baseline,
+                              wd / "proposals" / f"step-{k:02d}.json", guard)
     for k in range(k0, s.steps + 1):
-        before = current
         ppath = _step_proposal(run, k, current, guard.state.gain if guard else 1.0)
         _approve_and_push(run, ppath, f"step-{k:02d}", step=k)
         e = run.record_point("step", k, f"step-{k:02d}")
-        current = wd / e["path"]
-        out = _outcome(run, k, e, baseline, ppath)
+        current = _after_step(run, k, current, e, baseline, ppath, guard)
+    if guard is not None and s.steps:
+        _leave_no_worse(run, current, guard)
+
+
+def _after_step(run: _Run, k: int, before: Path, e: dict, baseline: dict, ppath: Path,
+                guard) -> Path:
+    """What follows step k's recording ``e`` (taken from ``before``): its result, the T
+    update, the guard's decision (a revert, or the stop), the target and noise-floor
+    checks. Each journaled part is done once: a resumed run calls this again for a step
+    whose bookkeeping a crash cut short. Returns the recording the next step starts from."""
+    s = run.s
+    current = run.wd / e["path"]
+    out = _outcome(run, k, e, baseline, ppath)
+    if run.find("step_result", step=k) is None:
         run.log("step_result", step=k, mean_amp=out.mean_amp, reduction_pct=out.reduction_pct,
                 predicted_reduction_pct=out.predicted_reduction_pct,
                 thrust_change_N=out.thrust_change_N, amps=out.amps)
@@ -1075,18 +1097,17 @@ def _steps(run: _Run) -> None:
                      f"({out.reduction_pct:.1f} % below baseline; predicted "
                      f"{out.predicted_reduction_pct:.1f} %), thrust {out.thrust_change_N:+.1f} N",
                      outcome=out)
-        if s.update_tmatrix and run.find("t_updated", step=k, phase="step") is None:
-            _update_t(run, k, "step", before, current)
-        if guard is not None:
-            decision = guard.judge(k, before, current)
-            if decision.action in ("revert", "stop"):
-                current = _revert(run, k, decision, current, guard)
-                if decision.action == "stop":
-                    raise _Stop("diverged", f"diverged after step {k}: {decision.reason}")
-                continue
-        _check_done(run, k, current, out)
-    if guard is not None and s.steps:
-        _leave_no_worse(run, current, guard)
+    if s.update_tmatrix and run.find("t_updated", step=k, phase="step") is None:
+        _update_t(run, k, "step", before, current)
+    if guard is not None:
+        decision = guard.judge(k, before, current)
+        if decision.action in ("revert", "stop"):
+            current = _revert(run, k, decision, current, guard)
+            if decision.action == "stop":
+                raise _Stop("diverged", f"diverged after step {k}: {decision.reason}")
+            return current
+    _check_done(run, k, current, out)
+    return current
 
 
 def _step_proposal(run: _Run, k: int, current: Path, step_gain: float = 1.0) -> Path:
