@@ -119,7 +119,7 @@ LAZY_LIGHT_ALLOWED: dict = {
     'hhcctl.cli.cmd_identify': ['hhcctl.errors', 'hhcctl.pipelines.defaults', 'hhcctl.pipelines.excitation', 'hhcctl.pipelines.identification', 'hhcctl.pipelines.tmatrix'],
     'hhcctl.cli.cmd_import': ['hhcctl.formats.daq.channel_map', 'hhcctl.formats.daq.importer'],
     'hhcctl.cli.cmd_live': ['hhcctl.live.layout', 'hhcctl.live.session'],
-    'hhcctl.cli.cmd_loop': ['hhcctl.cli.cmd_live', 'hhcctl.cli.progress', 'hhcctl.cli.text', 'hhcctl.errors', 'hhcctl.hil.model_error', 'hhcctl.loop.demo', 'hhcctl.loop.semi_closed', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.defaults'],
+    'hhcctl.cli.cmd_loop': ['hhcctl.cli.progress', 'hhcctl.cli.text', 'hhcctl.errors', 'hhcctl.hil.model_error', 'hhcctl.loop.demo', 'hhcctl.loop.semi_closed', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.defaults'],
     'hhcctl.cli.cmd_plant': ['hhcctl.hil.sensitivity', 'hhcctl.reporting.fanplot'],
     'hhcctl.cli.cmd_plot': ['hhcctl.reporting.plot_data', 'hhcctl.reporting.report'],
     'hhcctl.cli.cmd_recordings': ['hhcctl', 'hhcctl.formats.daq.summary', 'hhcctl.formats.mcap', 'hhcctl.formats.opening', 'hhcctl.live.timeline', 'hhcctl.pipelines.analysis', 'hhcctl.pipelines.harmonics'],

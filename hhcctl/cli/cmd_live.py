@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import click
 
 from hhcctl.cli.options import echo_json, json_option
 
-__all__ = ["live_cmd", "start_live", "report_live"]
+__all__ = ["live_cmd", "start_live", "report_live", "live_session"]
 
 
 def start_live(live, timeline=None, *, err: bool = True, name: str = "hhcctl"):
@@ -37,6 +39,25 @@ def report_live(session, err: bool = True) -> None:
     if s.url or dropped or s.faults:
         click.echo(f"live: {s.published} messages published, {dropped} events dropped, "
                    f"{s.faults} faults", err=err)
+
+
+@contextmanager
+def live_session(live, timeline, *, err: bool = True):
+    """The live server and/or run timeline a loop or demo asked for (None for neither).
+
+    Reported in one line after a run that finished; closed without a report when the run
+    raised, so an error stays one line.
+    """
+    session = start_live(live, timeline=timeline, err=err) \
+        if (live is not None or timeline) else None
+    try:
+        yield session
+    except BaseException:
+        if session is not None:
+            session.close()
+        raise
+    if session is not None:
+        report_live(session, err=err)
 
 
 @click.group("live")

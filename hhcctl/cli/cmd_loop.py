@@ -6,6 +6,7 @@ import sys
 
 import click
 
+from hhcctl.cli.cmd_live import live_session
 from hhcctl.cli.arguments import DEGREES, SEED, FiniteFloat, count
 from hhcctl.cli.options import (config_option, echo_json, harmonics_option, json_option,
                                 limit_option, live_option, one_harmonic, require_rig,
@@ -125,24 +126,16 @@ def loop_cmd(rig, key_path, timeout_s, mode, limit, ident_points, steps, target,
         if auto_approve:
             click.echo("closed loop: every proposal will be applied without asking (--auto-approve)",
                        err=as_json)
-    from hhcctl.cli.cmd_live import report_live, start_live
     from hhcctl.cli.progress import progress
 
-    session = start_live(live, timeline=timeline) if (live is not None or timeline) else None
-    try:
-        with progress("rig recording", "revs", as_json=as_json) as bar:
-            printer = _printer_to(err=as_json, bar=bar)
-            confirm = None if auto_approve else (
-                lambda proposal, status: click.confirm("Apply to rig?", default=False, err=as_json))
-            res = run_loop(settings, resume=bool(resume), on_event=printer, confirm=confirm,
-                           on_progress=bar,
-                           on_journal=session.journal_listener(settings.workdir) if session else None)
-    except BaseException:
-        if session is not None:
-            session.close()       # an error is one line: the timeline is not reported over it
-        raise
-    if session is not None:
-        report_live(session)
+    with live_session(live, timeline) as session, \
+            progress("rig recording", "revs", as_json=as_json) as bar:
+        printer = _printer_to(err=as_json, bar=bar)
+        confirm = None if auto_approve else (
+            lambda proposal, status: click.confirm("Apply to rig?", default=False, err=as_json))
+        res = run_loop(settings, resume=bool(resume), on_event=printer, confirm=confirm,
+                       on_progress=bar,
+                       on_journal=session.journal_listener(settings.workdir) if session else None)
     if as_json:
         echo_json(dataclasses.asdict(res))
     else:
@@ -183,20 +176,12 @@ def demo_cmd(workdir, hhc, speed, seed, no_plots, limit, model_error, steps, liv
     from hhcctl.hil.model_error import parse_model_error
     from hhcctl.loop.demo import run_demo
 
-    from hhcctl.cli.cmd_live import report_live, start_live
 
     err = parse_model_error(model_error) if model_error is not None else None
-    session = start_live(live, timeline=timeline) if (live is not None or timeline) else None
-    try:
+    with live_session(live, timeline) as session:
         res = run_demo(workdir, hhc=hhc, speed=speed, seed=seed, on_event=_printer_to(err=as_json),
                        plots=not no_plots, limit=limit, model_error=err, steps=steps,
                        observer=session)
-    except BaseException:
-        if session is not None:
-            session.close()       # an error is one line: the timeline is not reported over it
-        raise
-    if session is not None:
-        report_live(session)
     if as_json:
         import dataclasses
 
