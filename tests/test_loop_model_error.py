@@ -83,7 +83,11 @@ def test_guard_reverts_a_divergent_step_on_a_rig_served_with_a_100_deg_phase_err
     rec = {(e["phase"], e["index"]): e for e in ev if e["event"] == "recording"}
     base = rec[("baseline", 0)]["mean_amp"]
     assert rec[("step", 1)]["mean_amp"] > 1.2 * base
-    assert rec[("revert", 1)]["mean_amp"] < 1.05 * base
+    # Back at the baseline's controls the loads are the baseline's but for the hall's
+    # recording-to-recording wander (this rig is served unseeded: a few N, up to ~6 % of
+    # the mean seen at the same controls): the revert takes back most of the rise.
+    rise = rec[("step", 1)]["mean_amp"] - base
+    assert rec[("revert", 1)]["mean_amp"] - base < 0.25 * rise
     assert (wd / "proposals" / "revert-01.json").exists()
     # T learnt the error from the diverged step: the next steps converge
     upd = [e for e in ev if e["event"] == "t_updated"]

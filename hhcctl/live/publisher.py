@@ -40,6 +40,9 @@ QUEUE_LIMITS = {"rig": 64, "loop": 4096}
 BACKLOG = 256
 #: Pause after advertising a channel made by its first message, s (clients subscribe).
 _ADVERTISE_S = 0.3
+#: Longest wait for a watching client to subscribe to a channel made by its first
+#: message, s (a loaded machine answers late; bounded, and in the publisher's thread).
+_SUBSCRIBE_WAIT_S = 3.0
 #: Longest wait for new events before the publisher flushes the timeline, s.
 _IDLE_S = 0.2
 
@@ -115,14 +118,26 @@ class FoxgloveSink:
         except ImportError:
             raise InputError("--live needs the foxglove-sdk package "
                              "(pip install 'hhcctl[live]')") from None
+        from foxglove.websocket import ServerListener
+
+        class Watchers(ServerListener):
+            """The clients that subscribed to anything: someone is watching."""
+
+            def __init__(self):
+                self.clients: set[int] = set()
+
+            def on_subscribe(self, client, channel) -> None:
+                self.clients.add(client.id)
+
         self._fg = foxglove
         self._ctx = foxglove.Context()
+        self._watchers = Watchers()
         try:
             # No capability at all: clients can subscribe and nothing else.
             self._server = foxglove.start_server(
                 name=name, host=address.host, port=address.port, capabilities=[],
                 supported_encodings=[], services=None, context=self._ctx,
-                message_backlog_size=int(backlog))
+                message_backlog_size=int(backlog), server_listener=self._watchers)
         except Exception as exc:  # the SDK raises its own error types for a bad bind
             raise InputError(f"--live: cannot listen on {address.host}:{address.port}: {exc}") from None
         self.address = LiveAddress(address.host, int(self._server.port))
@@ -145,10 +160,14 @@ class FoxgloveSink:
 
     def write(self, msg: Message) -> None:
         if msg.topic not in self._channels:
-            self._channel(msg.topic)
+            ch = self._channel(msg.topic)
             # A channel made now is advertised now; clients subscribe on seeing it. Its
-            # first messages wait that long (in the publisher's thread, never the rig's).
-            time.sleep(_ADVERTISE_S)
+            # first messages wait for that (in the publisher's thread, never the rig's):
+            # while someone watches, until a subscription arrives or a bounded time.
+            wait = _SUBSCRIBE_WAIT_S if self._watchers.clients else _ADVERTISE_S
+            end = time.monotonic() + wait
+            while not ch.has_sinks() and time.monotonic() < end:
+                time.sleep(0.01)
         self._channels[msg.topic].log(msg.data, log_time=msg.log_time)
 
     def flush(self) -> None:
