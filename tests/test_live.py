@@ -291,18 +291,26 @@ def test_loop_live_topics_match_the_journal_and_run_mcap_holds_the_run(rig_plain
     want = {"/loop/log", "/loop/state", "/loop/verdict", "/loop/proposal", "/loop/push",
             "/loop/tmatrix", "/recording/revolution", "/recording/harmonics"}
     assert want <= got.topics(), (got.topics(), got.closed, len(got.raw), events, out)
-    by_time = {T.log_time_of(e): e for e in entries}
+    # journal entries by log time (two entries can share a millisecond)
+    by_time: dict = {}
+    for e in entries:
+        by_time.setdefault(T.log_time_of(e), []).append(e)
+
+    def entry_at(t, *names):
+        return next(e for e in by_time[t] if e["event"] in names)
+
     for t, doc in got.by_topic("/loop/log"):
-        assert t in by_time and doc["message"].startswith(by_time[t]["event"])
+        assert t in by_time and any(doc["message"].startswith(e["event"]) for e in by_time[t])
         assert doc["timestamp"] == {"sec": t // 10**9, "nsec": t % 10**9}
     for t, doc in got.by_topic("/loop/verdict"):
-        e = by_time[t]
-        assert e["event"] == "recording" and doc["path"] == e["path"]
+        e = entry_at(t, "recording")
+        assert doc["path"] == e["path"]
         assert doc["mean_amp"] == e["mean_amp"] and doc["steady"] == e["steady"]
     for t, doc in got.by_topic("/loop/push"):
-        assert doc["event"] == by_time[t]["event"] in ("approval", "pushed")
+        assert doc["event"] in ("approval", "pushed")
+        assert doc["event"] == entry_at(t, "approval", "pushed")["event"]
     for t, doc in got.by_topic("/loop/proposal"):
-        e = by_time[t]
+        e = entry_at(t, "proposal", "revert_proposal")
         assert doc["gamma_deg"] == e["gamma_deg"] and doc["step"] == e["step"]
         assert doc["margin_deg"] == pytest.approx(0.3 - max(abs(g) for g in e["gamma_deg"]),
                                                   abs=1e-12)

@@ -43,6 +43,8 @@ _ADVERTISE_S = 0.3
 #: Longest wait for a watching client to subscribe to a channel made by its first
 #: message, s (a loaded machine answers late; bounded, and in the publisher's thread).
 _SUBSCRIBE_WAIT_S = 3.0
+#: Time the clients are given to receive the last messages before the server stops, s.
+_DRAIN_S = 1.0
 #: Longest wait for new events before the publisher flushes the timeline, s.
 _IDLE_S = 0.2
 
@@ -174,6 +176,11 @@ class FoxgloveSink:
         pass
 
     def close(self) -> None:
+        if self._watchers.clients:
+            # the clients' queues are sent by the SDK's own threads: a watching client gets
+            # the run's last messages before the server goes (bounded: a stalled client
+            # does not hold the command up)
+            time.sleep(_DRAIN_S)
         self._server.stop()
 
 
