@@ -29,6 +29,8 @@ from hhcctl.journal import read_journal
 from hhcctl.loop.semi_closed import LoopSettings, run_loop
 from hhcctl.pipelines.proposal import Proposal
 
+from waiting import wait_for as _wait  # noqa: E402
+
 WATCHDOG_S = 1.0
 
 #: ``hhcctl loop`` as the CLI runs it, except that the recording of one test point never
@@ -60,16 +62,6 @@ def rig(tmp_path):
 
 def _journal(wd):
     return read_journal(Path(wd) / "journal.jsonl").entries
-
-
-def _wait(pred, timeout_s, what):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 #: ``hhcctl loop`` whose T update after step 1 never returns: killed between step 1's

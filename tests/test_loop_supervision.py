@@ -27,6 +27,8 @@ from hhcctl.journal import read_journal
 from hhcctl.loop.supervision import LOCK_FILE, RunLock
 from hhcctl.loop.semi_closed import LoopSettings, run_loop
 
+from waiting import wait_for as _wait  # noqa: E402
+
 WATCHDOG_S = 1.0
 
 
@@ -50,16 +52,6 @@ def rig(tmp_path):
 
 def _events(wd):
     return [e["event"] for e in read_journal(Path(wd) / "journal.jsonl")]
-
-
-def _wait(pred, timeout_s, what):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_clean_run_arms_then_disarms_the_watchdog(rig, tmp_path):

@@ -41,6 +41,18 @@ def _renamed(exc: HhcctlError, tmp: str, shown: str) -> HhcctlError:
 
 
 @contextmanager
+def _spool(prefix: str, name: str):
+    """A temporary file's path for the block; an error the block raises names ``-``, never
+    the temporary file."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as folder:
+        path = str(Path(folder) / name)
+        try:
+            yield path
+        except HhcctlError as exc:
+            raise _renamed(exc, path, STDIO) from None
+
+
+@contextmanager
 def input_file(name, stdin=None):
     """A path to read ``name`` from: ``name`` itself, or standard input spooled to a file.
 
@@ -67,17 +79,13 @@ def input_file(name, stdin=None):
     if src.isatty():
         raise InputError("standard input is a terminal: pipe a recording into it "
                          "(hhcctl convert run.tdx -o - | hhcctl analyze -)", STDIO)
-    with tempfile.TemporaryDirectory(prefix="hhcctl-stdin-") as folder:
-        path = str(Path(folder) / "stdin")
+    with _spool("hhcctl-stdin-", "stdin") as path:
         with open(path, "wb") as f:
             shutil.copyfileobj(src, f, _CHUNK)
             size = f.tell()
         if size == 0:
             raise InputError("standard input is empty", STDIO)
-        try:
-            yield path
-        except HhcctlError as exc:
-            raise _renamed(exc, path, STDIO) from None
+        yield path
 
 
 @contextmanager
@@ -112,12 +120,8 @@ def output_file(name, stdout=None, suffix: str = ""):
     if dst.isatty():
         raise InputError("will not write a binary file to a terminal: redirect standard "
                          "output (-o - > file, or | another command)", STDIO)
-    with tempfile.TemporaryDirectory(prefix="hhcctl-stdout-") as folder:
-        path = str(Path(folder) / f"stdout{suffix}")
-        try:
-            yield path
-        except HhcctlError as exc:
-            raise _renamed(exc, path, STDIO) from None
+    with _spool("hhcctl-stdout-", f"stdout{suffix}") as path:
+        yield path
         with open(path, "rb") as f:
             shutil.copyfileobj(f, dst, _CHUNK)
         dst.flush()
